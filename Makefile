@@ -1,0 +1,43 @@
+# orchardgen: `make dataset` renders the default dataset, `make test` runs the suite.
+# Both set up .venv first (quick when pyproject.toml has not changed).
+
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.orchardgen-installed
+DATA   ?= data/default
+PYTEST_ARGS ?=
+
+.PHONY: setup dataset train test bench trees clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip==24.3.1
+	$(PY) -m pip install --quiet -e '.[render,train,test]'
+	@touch $(STAMP)
+
+dataset: setup
+	@echo "make dataset: the dataset stage (Blender render -> Parquet shards) is not built yet."
+	@echo "Available now: $(VENV)/bin/orchardgen trees --help"
+	@exit 1
+
+train: setup
+	@echo "make train: the training stage (Depth Anything V2 fine-tuning) is not built yet."
+	@exit 1
+
+test: setup
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+bench: setup
+	$(PY) bench/mesh_speed.py
+
+# Regenerate the bundled demo trees from their recorded seeds.
+trees: setup
+	$(VENV)/bin/orchardgen trees generate --arch envy --count 4 --seed 7 --out trees
+	$(VENV)/bin/orchardgen trees generate --arch ufo --count 2 --seed 7 --out trees
+	$(VENV)/bin/orchardgen trees generate --arch tiny --count 1 --seed 0 --out trees
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -1,0 +1,73 @@
+"""The ``orchardgen`` command line: a click group whose subcommand groups live in ``orchardgen.commands``.
+
+This module imports only click and the core. Each command imports what it needs when it runs, so
+``orchardgen --help`` never loads bpy or torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import click
+
+from orchardgen import __version__
+from orchardgen.errors import InputError
+
+
+class _InputFailure(click.ClickException):
+    """An :class:`InputError` surfaced by the CLI: one line on stderr, exit status 2."""
+
+    exit_code = 2
+
+    def show(self, file=None) -> None:
+        click.echo(f"orchardgen: error: {self.message}", err=True)
+
+
+class _Group(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except InputError as exc:
+            raise _InputFailure(str(exc)) from None
+
+
+class _LogFormatter(logging.Formatter):
+    def format(self, record):
+        level = record.levelname.lower()
+        return f"orchardgen: {level}: {record.getMessage()}" if record.levelno >= logging.WARNING \
+            else record.getMessage()
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="orchardgen")
+@click.option("-v", "--verbose", count=True, help="More log output (repeat for debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+def cli(verbose: int, quiet: bool) -> None:
+    """Synthetic metric-depth training data from cylinder models of dormant apple trees."""
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    root = logging.getLogger("orchardgen")
+    root.setLevel(level)
+    if not any(getattr(h, "_orchardgen", False) for h in root.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_LogFormatter())
+        handler._orchardgen = True
+        root.addHandler(handler)
+    root.propagate = False
+
+
+def _register() -> None:
+    from orchardgen.commands import trees
+
+    cli.add_command(trees.group)
+
+
+_register()
+
+
+def main() -> None:
+    cli(prog_name="orchardgen")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Click command groups. No logic here: parsing, output and exit codes only."""

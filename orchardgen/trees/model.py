@@ -1,0 +1,358 @@
+"""The tree model ``orchardgen.tree/1``: a validated set of tapered cylinders.
+
+A tree file is a JSON object::
+
+    {
+      "schema": "orchardgen.tree/1",
+      "tree_id": "envy_7_000",            # letters, digits, _ . - only
+      "architecture": "envy",             # envy | ufo | qsm | other
+      "units": "m",
+      "frame": {"origin": "trunk base", "up": "+z", "row": "+x"},
+      "source": {...},                    # how it was made (importer, generator, seed, ...)
+      "cylinders": [
+        {"id": 0, "kind": "trunk", "part": "trunk_1", "parent": null,
+         "start": [x, y, z], "end": [x, y, z], "radius_start": r0, "radius_end": r1},
+        ...
+      ]
+    }
+
+In memory a :class:`Tree` holds the cylinders as numpy arrays (one row per cylinder), which is what
+the mesh builder and the renderer consume. :func:`load` validates everything and raises
+:class:`~orchardgen.errors.InputError` with a one-line message naming the file, the cylinder and the
+field; :func:`dumps` writes a canonical document (same tree → same bytes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orchardgen import atomic
+from orchardgen.errors import InputError
+
+SCHEMA = "orchardgen.tree/1"
+ARCHITECTURES = ("envy", "ufo", "qsm", "other")
+#: Cylinder kinds and their class ids in the label images (DESIGN §3).
+KINDS = {"trunk": 1, "branch": 2, "spur": 3}
+KIND_NAMES = {v: k for k, v in KINDS.items()}
+FRAME = {"origin": "trunk base", "up": "+z", "row": "+x"}
+_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+#: Decimal places kept when writing coordinates and radii (0.1 µm).
+DECIMALS = 7
+
+
+@dataclass
+class Tree:
+    """A tree as arrays. ``parent`` holds row indices (-1 for none), not ids."""
+
+    tree_id: str
+    architecture: str
+    ids: np.ndarray  # (n,) int64
+    kind: np.ndarray  # (n,) uint8, values of KINDS
+    part: list[str]
+    parent: np.ndarray  # (n,) int64 row index or -1
+    start: np.ndarray  # (n, 3) float64
+    end: np.ndarray  # (n, 3) float64
+    radius_start: np.ndarray  # (n,) float64
+    radius_end: np.ndarray  # (n,) float64
+    source: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.linalg.norm(self.end - self.start, axis=1)
+
+    def select(self, kind: str) -> np.ndarray:
+        """Boolean row mask of the cylinders of one kind."""
+        return self.kind == KINDS[kind]
+
+    def info(self) -> dict:
+        """Summary figures: counts and lengths by kind, height, bounding box."""
+        pts = np.concatenate([self.start, self.end])
+        lengths = self.lengths
+        counts = {k: int(np.count_nonzero(self.kind == c)) for k, c in KINDS.items()}
+        by_kind = {k: round(float(lengths[self.kind == c].sum()), 4) for k, c in KINDS.items()}
+        # Bounding box of the surfaces: endpoints grown by the larger radius.
+        r = np.concatenate([self.radius_start, self.radius_end])[:, None]
+        lo, hi = (pts - r).min(axis=0), (pts + r).max(axis=0)
+        return {
+            "tree_id": self.tree_id,
+            "architecture": self.architecture,
+            "cylinders": len(self),
+            "counts": counts,
+            "height_m": round(float(hi[2]), 4),
+            "bbox_min_m": [round(float(v), 4) for v in lo],
+            "bbox_max_m": [round(float(v), 4) for v in hi],
+            "total_length_m": round(float(lengths.sum()), 4),
+            "length_by_kind_m": by_kind,
+        }
+
+
+# ----------------------------------------------------------------------------------------- building
+
+
+def from_records(tree_id: str, architecture: str, records: list[dict], source: dict,
+                 origin: str = "<memory>") -> Tree:
+    """Build and validate a :class:`Tree` from cylinder dicts (as in the JSON document)."""
+    doc = {
+        "schema": SCHEMA,
+        "tree_id": tree_id,
+        "architecture": architecture,
+        "units": "m",
+        "frame": dict(FRAME),
+        "source": source,
+        "cylinders": records,
+    }
+    return from_document(doc, origin)
+
+
+def from_arrays(tree_id: str, architecture: str, *, kind, part, parent, start, end,
+                radius_start, radius_end, source: dict, origin: str = "<memory>") -> Tree:
+    """Build a tree from arrays (ids are the row numbers), rounded as it will be written, validated."""
+    n = len(part)
+    start = np.round(np.asarray(start, dtype=np.float64).reshape(n, 3), DECIMALS)
+    end = np.round(np.asarray(end, dtype=np.float64).reshape(n, 3), DECIMALS)
+    r0 = np.round(np.asarray(radius_start, dtype=np.float64).reshape(n), DECIMALS)
+    r1 = np.round(np.asarray(radius_end, dtype=np.float64).reshape(n), DECIMALS)
+    kind = np.asarray(kind, dtype=np.uint8).reshape(n)
+    parent = np.asarray(parent, dtype=np.int64).reshape(n)
+    records = [
+        {
+            "id": i,
+            "kind": KIND_NAMES[int(kind[i])],
+            "part": part[i],
+            "parent": None if parent[i] < 0 else int(parent[i]),
+            "start": start[i].tolist(),
+            "end": end[i].tolist(),
+            "radius_start": float(r0[i]),
+            "radius_end": float(r1[i]),
+        }
+        for i in range(n)
+    ]
+    return from_records(tree_id, architecture, records, source, origin)
+
+
+# ----------------------------------------------------------------------------------------- validation
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _describe(v) -> str:
+    if isinstance(v, str):
+        s = json.dumps(v)
+        return s if len(s) <= 40 else s[:37] + '..."'
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, dict)):
+        return f"{'an array' if isinstance(v, list) else 'an object'} of length {len(v)}"
+    return repr(v)
+
+
+def _finite_number(path, fld: str, v) -> float:
+    if not _is_number(v):
+        raise InputError(f"{path}: {fld}: must be a number, got {_describe(v)}")
+    x = float(v)
+    if not math.isfinite(x):
+        raise InputError(f"{path}: {fld}: must be finite, got {_describe(v)}")
+    return x
+
+
+def _vector3(path, fld: str, v) -> list[float]:
+    if not isinstance(v, list):
+        raise InputError(f"{path}: {fld}: must be an array of 3 numbers, got {_describe(v)}")
+    if len(v) != 3:
+        raise InputError(f"{path}: {fld}: must have 3 components, got {len(v)}")
+    return [_finite_number(path, f"{fld}[{i}]", x) for i, x in enumerate(v)]
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def from_document(doc, path="<memory>") -> Tree:
+    """Validate a parsed JSON document and return the :class:`Tree`."""
+    if not isinstance(doc, dict):
+        kind = "an array" if isinstance(doc, list) else type(doc).__name__
+        raise InputError(f"{path}: document must be a JSON object, got {kind}")
+    for key in ("schema", "tree_id", "architecture", "units", "frame", "source", "cylinders"):
+        if key not in doc:
+            raise InputError(f"{path}: {key}: missing")
+    if doc["schema"] != SCHEMA:
+        raise InputError(f"{path}: schema: expected {SCHEMA!r}, got {_describe(doc['schema'])}")
+    tree_id = doc["tree_id"]
+    if not isinstance(tree_id, str) or not _ID_RE.match(tree_id):
+        raise InputError(f"{path}: tree_id: must be a non-empty string of letters, digits, '_', '.', '-',"
+                         f" got {_describe(tree_id)}")
+    if doc["architecture"] not in ARCHITECTURES:
+        raise InputError(f"{path}: architecture: must be one of {', '.join(ARCHITECTURES)},"
+                         f" got {_describe(doc['architecture'])}")
+    if doc["units"] != "m":
+        raise InputError(f"{path}: units: must be \"m\", got {_describe(doc['units'])}")
+    for key in ("frame", "source"):
+        if not isinstance(doc[key], dict):
+            raise InputError(f"{path}: {key}: must be an object, got {_describe(doc[key])}")
+    cyls = doc["cylinders"]
+    if not isinstance(cyls, list):
+        raise InputError(f"{path}: cylinders: must be an array, got {_describe(cyls)}")
+    if not cyls:
+        raise InputError(f"{path}: cylinders: must not be empty")
+
+    n = len(cyls)
+    ids = np.empty(n, dtype=np.int64)
+    kind = np.empty(n, dtype=np.uint8)
+    parent_ids: list[int | None] = []
+    parts: list[str] = []
+    start = np.empty((n, 3))
+    end = np.empty((n, 3))
+    r0 = np.empty(n)
+    r1 = np.empty(n)
+    index_of: dict[int, int] = {}
+    for i, c in enumerate(cyls):
+        at = f"cylinders[{i}]"
+        if not isinstance(c, dict):
+            raise InputError(f"{path}: {at}: must be an object, got {_describe(c)}")
+        for key in ("id", "kind", "part", "parent", "start", "end", "radius_start", "radius_end"):
+            if key not in c:
+                raise InputError(f"{path}: {at}.{key}: missing")
+        if not _is_int(c["id"]):
+            raise InputError(f"{path}: {at}.id: must be an integer, got {_describe(c['id'])}")
+        if c["id"] in index_of:
+            raise InputError(f"{path}: {at}.id: duplicate id {c['id']} (also cylinders[{index_of[c['id']]}])")
+        index_of[c["id"]] = i
+        ids[i] = c["id"]
+        if c["kind"] not in KINDS:
+            raise InputError(f"{path}: {at}.kind: must be one of trunk, branch, spur, got {_describe(c['kind'])}")
+        kind[i] = KINDS[c["kind"]]
+        if not isinstance(c["part"], str):
+            raise InputError(f"{path}: {at}.part: must be a string, got {_describe(c['part'])}")
+        parts.append(c["part"])
+        p = c["parent"]
+        if p is not None and not _is_int(p):
+            raise InputError(f"{path}: {at}.parent: must be a cylinder id or null, got {_describe(p)}")
+        parent_ids.append(p)
+        start[i] = _vector3(path, f"{at}.start", c["start"])
+        end[i] = _vector3(path, f"{at}.end", c["end"])
+        for key, arr in (("radius_start", r0), ("radius_end", r1)):
+            r = _finite_number(path, f"{at}.{key}", c[key])
+            if r <= 0:
+                raise InputError(f"{path}: {at}.{key}: must be > 0, got {_describe(c[key])}")
+            arr[i] = r
+        length = float(np.linalg.norm(end[i] - start[i]))
+        if not length > 0:
+            raise InputError(f"{path}: {at}: zero length (start equals end)")
+
+    parent = np.full(n, -1, dtype=np.int64)
+    for i, p in enumerate(parent_ids):
+        if p is None:
+            continue
+        if p not in index_of:
+            raise InputError(f"{path}: cylinders[{i}].parent: no cylinder has id {p}")
+        if index_of[p] == i:
+            raise InputError(f"{path}: cylinders[{i}].parent: a cylinder cannot be its own parent")
+        parent[i] = index_of[p]
+    _check_acyclic(path, parent)
+    if not np.any(kind == KINDS["trunk"]):
+        raise InputError(f"{path}: cylinders: the tree has no trunk cylinder")
+
+    return Tree(tree_id=tree_id, architecture=doc["architecture"], ids=ids, kind=kind, part=parts,
+                parent=parent, start=start, end=end, radius_start=r0, radius_end=r1,
+                source=doc["source"])
+
+
+def _check_acyclic(path, parent: np.ndarray) -> None:
+    """Raise if following parents from any cylinder comes back to it."""
+    n = parent.shape[0]
+    state = np.zeros(n, dtype=np.uint8)  # 0 unvisited, 1 on current walk, 2 known good
+    for i in range(n):
+        walk = []
+        j = i
+        while j >= 0 and state[j] == 0:
+            state[j] = 1
+            walk.append(j)
+            j = int(parent[j])
+        if j >= 0 and state[j] == 1:
+            raise InputError(f"{path}: cylinders[{j}].parent: parent chain forms a cycle")
+        state[walk] = 2
+
+
+# ----------------------------------------------------------------------------------------- file I/O
+
+
+def loads(text: str, path="<memory>") -> Tree:
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON: line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    return from_document(doc, path)
+
+
+def load(path) -> Tree:
+    """Read and validate a tree file."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a tree JSON file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not valid JSON: not UTF-8 text") from None
+    return loads(text, path)
+
+
+def _num(x: float) -> float | int:
+    return round(float(x), DECIMALS)
+
+
+def to_document(tree: Tree) -> dict:
+    ids = tree.ids
+    return {
+        "schema": SCHEMA,
+        "tree_id": tree.tree_id,
+        "architecture": tree.architecture,
+        "units": "m",
+        "frame": dict(FRAME),
+        "source": tree.source,
+        "cylinders": [
+            {
+                "id": int(ids[i]),
+                "kind": KIND_NAMES[int(tree.kind[i])],
+                "part": tree.part[i],
+                "parent": None if tree.parent[i] < 0 else int(ids[tree.parent[i]]),
+                "start": [_num(v) for v in tree.start[i]],
+                "end": [_num(v) for v in tree.end[i]],
+                "radius_start": _num(tree.radius_start[i]),
+                "radius_end": _num(tree.radius_end[i]),
+            }
+            for i in range(len(tree))
+        ],
+    }
+
+
+def dumps(tree: Tree) -> str:
+    """Canonical JSON text: header keys indented, one cylinder per line, trailing newline."""
+    doc = to_document(tree)
+    cyls = doc.pop("cylinders")
+    head = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
+    body = ",\n".join("    " + json.dumps(c, separators=(", ", ": "), allow_nan=False) for c in cyls)
+    return head[:-2] + ',\n  "cylinders": [\n' + body + "\n  ]\n}\n"
+
+
+def save(tree: Tree, path) -> None:
+    """Write a tree file atomically."""
+    atomic.write_text(path, dumps(tree))
