@@ -7,7 +7,6 @@ This module imports only click and the core. Each command imports what it needs 
 from __future__ import annotations
 
 import logging
-import sys
 
 import click
 
@@ -32,11 +31,14 @@ class _Group(click.Group):
             raise _InputFailure(str(exc)) from None
 
 
-class _LogFormatter(logging.Formatter):
-    def format(self, record):
-        level = record.levelname.lower()
-        return f"orchardgen: {level}: {record.getMessage()}" if record.levelno >= logging.WARNING \
-            else record.getMessage()
+class _EchoHandler(logging.Handler):
+    """Log lines to whatever stderr is now (so tests capturing stderr see them)."""
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            msg = f"orchardgen: {record.levelname.lower()}: {msg}"
+        click.echo(msg, err=True)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -48,11 +50,8 @@ def cli(verbose: int, quiet: bool) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     root = logging.getLogger("orchardgen")
     root.setLevel(level)
-    if not any(getattr(h, "_orchardgen", False) for h in root.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(_LogFormatter())
-        handler._orchardgen = True
-        root.addHandler(handler)
+    if not any(isinstance(h, _EchoHandler) for h in root.handlers):
+        root.addHandler(_EchoHandler())
     root.propagate = False
 
 

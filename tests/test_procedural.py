@@ -1,0 +1,104 @@
+import hashlib
+
+import numpy as np
+import pytest
+
+from orchardgen.trees import model
+from orchardgen.trees.procedural import generate
+from tests.conftest import ROOT
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_generate_is_deterministic_and_depends_only_on_arch_seed_index(cli, tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b" / "deeper", tmp_path / "c"
+    assert cli("trees", "generate", "--arch", "envy", "--count", "3", "--seed", "11", "--out", a).exit_code == 0
+    assert cli("trees", "generate", "--arch", "envy", "--count", "3", "--seed", "11", "--out", b).exit_code == 0
+    assert cli("trees", "generate", "--arch", "envy", "--count", "1", "--seed", "11", "--start-index", "2",
+               "--out", c).exit_code == 0
+    names = sorted(p.name for p in a.iterdir())
+    assert names == ["envy_s11_000.json", "envy_s11_001.json", "envy_s11_002.json"]  # and nothing else
+    assert sorted(p.name for p in b.iterdir()) == names
+    for n in names:
+        assert _sha(a / n) == _sha(b / n)
+    assert [p.name for p in c.iterdir()] == ["envy_s11_002.json"]
+    assert _sha(c / "envy_s11_002.json") == _sha(a / "envy_s11_002.json")
+    assert _sha(a / names[0]) != _sha(a / names[1])
+
+
+BUNDLED = sorted((ROOT / "trees").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.name for p in BUNDLED])
+def test_bundled_trees_regenerate_from_their_seeds(path):
+    tree = model.load(path)
+    src = tree.source
+    assert src["generator"] == "orchardgen.trees.procedural"
+    again = generate(src["arch"], src["seed"], src["index"])
+    assert model.dumps(again) == path.read_text()
+
+
+def test_bundled_set():
+    names = [p.stem for p in BUNDLED]
+    assert sum(n.startswith("envy") for n in names) >= 4
+    assert sum(n.startswith("ufo") for n in names) >= 2
+    assert "tiny_s0_000" in names
+
+
+@pytest.mark.parametrize("index", range(3))
+def test_envy_dimensions(index):
+    t = generate("envy", 3, index)
+    s = t.info()
+    assert 1500 <= len(t) <= 2100
+    assert 3.6 <= s["height_m"] <= 4.3
+    assert s["counts"]["trunk"] >= 70 and s["counts"]["spur"] > s["counts"]["branch"]
+    pts = np.concatenate([t.start, t.end])
+    assert np.abs(pts[:, 0]).max() <= 2.05 and np.abs(pts[:, 0]).max() >= 1.5  # about ±2 m in the trellis plane
+    assert np.abs(pts[:, 1]).max() <= 0.35  # ±0.35 m out of it
+    assert np.median(t.lengths) == pytest.approx(0.05, abs=0.005)
+    trunk = t.kind == 1
+    assert 0.013 <= t.radius_start[trunk][0] <= 0.017
+    assert t.radius_end[trunk][-1] < t.radius_start[trunk][0]
+    spur = t.kind == 3
+    r = np.concatenate([t.radius_start[spur], t.radius_end[spur]])
+    assert r.min() >= 0.003 - 1e-9 and r.max() <= 0.0065 + 1e-9
+    assert t.architecture == "envy"
+
+
+@pytest.mark.parametrize("index", range(2))
+def test_ufo_dimensions(index):
+    t = generate("ufo", 3, index)
+    assert 2500 <= len(t) <= 3600
+    trunk = np.flatnonzero(t.kind == 1)
+    mid = (t.start[trunk] + t.end[trunk]) / 2
+    flat = mid[mid[:, 0] > 0.3]
+    assert np.all(np.abs(flat[:, 2] - 0.35) < 0.05)  # near-horizontal trunk at about 0.35 m
+    assert flat[:, 0].max() > 2.4
+    # Evenly spaced upright shoots: the shoot bases along x are evenly spaced and the shoots rise.
+    shoot_parts = sorted({p for p, k in zip(t.part, t.kind) if p.startswith("branch_")})
+    bases = np.array([t.start[t.part.index(p)] for p in shoot_parts])
+    tops = np.array([t.end[len(t.part) - 1 - t.part[::-1].index(p)] for p in shoot_parts])
+    assert len(shoot_parts) >= 8
+    gaps = np.diff(np.sort(bases[:, 0]))
+    assert gaps.std() < 0.25 * gaps.mean()
+    assert np.all(tops[:, 2] - bases[:, 2] > 1.5)
+    assert np.median(t.lengths) == pytest.approx(0.01, abs=0.003)
+    assert t.architecture == "ufo"
+
+
+def test_tiny_tree(tiny_tree):
+    t = tiny_tree
+    assert len(t) <= 40
+    counts = t.info()["counts"]
+    assert counts["trunk"] >= 1 and counts["spur"] >= 2
+    assert len({p for p, k in zip(t.part, t.kind) if k == 2}) == 2  # two branches
+
+
+def test_generate_bad_arguments(cli, tmp_path):
+    res = cli("trees", "generate", "--arch", "pear", "--out", tmp_path)
+    assert res.exit_code == 2
+    res = cli("trees", "generate", "--arch", "envy", "--count", "0", "--out", tmp_path)
+    assert res.exit_code == 2
+    assert list(tmp_path.iterdir()) == []
