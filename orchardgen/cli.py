@@ -56,9 +56,10 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import trees
+    from orchardgen.commands import render, trees
 
     cli.add_command(trees.group)
+    cli.add_command(render.render)
 
 
 _register()

@@ -35,3 +35,29 @@ def tiny_tree():
     from orchardgen.trees.procedural import generate
 
     return generate("tiny", 0, 0)
+
+
+DATA = ROOT / "tests" / "data"
+TINY = ROOT / "trees" / "tiny_s0_000.json"
+
+
+def render_jobs(out_dir, recipe_path, *, seed=0, gt_only=True, sets=None, edit=None, samples=None):
+    """Build the jobs of a recipe for the tiny tree, optionally edit them, merge them into one job
+    (one Blender process) and render it. Returns the output directory."""
+    from orchardgen.scene import job as jobs
+    from orchardgen.scene import recipe as recipes
+    from orchardgen.scene.run import run_job
+    from orchardgen.trees import model
+
+    rec = recipes.load(recipe_path)
+    tree = model.load(TINY)
+    built = [jobs.build(rec, tree, TINY, cs, out_dir=out_dir, seed=seed, samples=samples or rec.render.samples,
+                        gt_only=gt_only) for cs in recipes.pick_sets(rec, sets)]
+    if edit is not None:
+        built = [edit(j) for j in built]
+    merged = dict(built[0])
+    merged["frames"] = [f for j in built for f in j["frames"]]
+    if any(j.get("box") for j in built):
+        merged["box"] = next(j["box"] for j in built if j.get("box"))
+    run_job(merged, Path(out_dir) / ".job.json")
+    return Path(out_dir)

@@ -1,0 +1,117 @@
+"""Pinhole cameras: intrinsics from Blender's lens model, OpenCV poses, projection (numpy only).
+
+Conventions (DESIGN §3):
+
+* K uses OpenCV's pixel-centre convention: pixel (0, 0) is centred at (0, 0), so an unshifted camera
+  has ``cx = (W - 1) / 2``.
+* ``f_px = lens / sensor * view`` where ``view`` is W or H by the sensor fit (AUTO: the larger side;
+  the sensor size is ``sensor_width`` for AUTO and HORIZONTAL, ``sensor_height`` for VERTICAL).
+  ``cx = (W - 1)/2 - shift_x * view``, ``cy = (H - 1)/2 + shift_y * view / pixel_aspect``.
+* Poses are camera-to-world 4×4 in the OpenCV camera frame (x right, y down, z forward);
+  Blender's camera frame is (x right, y up, z backward): ``cam2world_cv = matrix_world @ FLIP``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: diag(1, -1, -1, 1): Blender camera frame ↔ OpenCV camera frame (its own inverse).
+FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+SENSOR_FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
+
+
+@dataclass(frozen=True)
+class Lens:
+    """A Blender perspective camera's intrinsic settings plus the image size."""
+
+    lens_mm: float
+    sensor_width_mm: float
+    sensor_height_mm: float
+    sensor_fit: str
+    width: int
+    height: int
+    shift_x: float = 0.0
+    shift_y: float = 0.0
+    pixel_aspect: float = 1.0
+
+    def to_dict(self) -> dict:
+        return {
+            "lens_mm": self.lens_mm, "sensor_width_mm": self.sensor_width_mm,
+            "sensor_height_mm": self.sensor_height_mm, "sensor_fit": self.sensor_fit,
+            "width": self.width, "height": self.height, "shift_x": self.shift_x, "shift_y": self.shift_y,
+            "pixel_aspect": self.pixel_aspect,
+        }
+
+
+def intrinsics(lens: Lens) -> np.ndarray:
+    """3×3 K (float64) for a Blender camera, OpenCV pixel-centre convention."""
+    W, H = lens.width, lens.height
+    fit = lens.sensor_fit
+    if fit == "AUTO":
+        horizontal = W * lens.pixel_aspect >= H
+        sensor = lens.sensor_width_mm
+    elif fit == "HORIZONTAL":
+        horizontal, sensor = True, lens.sensor_width_mm
+    elif fit == "VERTICAL":
+        horizontal, sensor = False, lens.sensor_height_mm
+    else:
+        raise ValueError(f"sensor_fit must be one of {SENSOR_FITS}, got {fit!r}")
+    view = W if horizontal else H * lens.pixel_aspect
+    fx = lens.lens_mm / sensor * view
+    fy = fx / lens.pixel_aspect
+    cx = (W - 1) / 2.0 - lens.shift_x * view
+    cy = (H - 1) / 2.0 + lens.shift_y * view / lens.pixel_aspect
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV camera-to-world 4×4 for a camera at ``position`` looking at ``target`` (image up ≈ ``up``)."""
+    p = np.asarray(position, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - p
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, dtype=np.float64)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking straight up or down: pick any right vector
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, p
+    return m
+
+
+def world_to_camera(cam2world: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (n, 3) from world into the OpenCV camera frame."""
+    R, t = cam2world[:3, :3], cam2world[:3, 3]
+    return (np.asarray(points, dtype=np.float64) - t) @ R
+
+
+def project(K: np.ndarray, cam2world: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World points (n, 3) → pixel coordinates (n, 2), OpenCV convention; points must be in front."""
+    pc = world_to_camera(cam2world, points)
+    uv = pc @ K.T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def backproject(K: np.ndarray, cam2world: np.ndarray, depth: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """World points of the pixels with planar ``depth`` > 0 (and ``mask``), row-major order, (n, 3)."""
+    H, W = depth.shape
+    valid = depth > 0 if mask is None else (depth > 0) & mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    pc = np.stack([x, y, z], axis=1)
+    return pc @ cam2world[:3, :3].T + cam2world[:3, 3]
+
+
+def is_rigid(m: np.ndarray, tol: float = 1e-6) -> bool:
+    """True for a 4×4 rotation + translation (orthonormal, det +1, last row 0 0 0 1)."""
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        return False
+    R = m[:3, :3]
+    return (np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol
+            and np.allclose(m[3], [0, 0, 0, 1], atol=tol))

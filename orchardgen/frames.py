@@ -1,0 +1,109 @@
+"""One rendered frame on disk, and the conventions every frame carries.
+
+A frame ``<frame_id>`` in a directory is four files, each written atomically, the JSON last (its
+presence means the frame is complete):
+
+* ``<frame_id>.rgb.png``    8-bit sRGB RGB
+* ``<frame_id>.depth.exr``  single channel ``Z``, float32, planar depth in metres, 0.0 = no surface
+* ``<frame_id>.labels.png`` single-channel uint8 class ids (:data:`LABELS`)
+* ``<frame_id>.json``       metadata: ids, K, cam2world, tree_to_world, box, seeds, versions, timings
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from orchardgen import atomic
+from orchardgen.errors import InputError
+
+#: Class ids of the label images. Part of the data format.
+LABELS = {"none": 0, "trunk": 1, "branch": 2, "spur": 3, "box": 4, "ground": 5, "trellis": 6, "other_trees": 7}
+#: Masks by name, as sets of label ids ("tree" = trunk ∪ branch ∪ spur).
+MASKS = {"trunk": (1,), "branch": (2,), "spur": (3,), "box": (4,), "tree": (1, 2, 3)}
+CONVENTIONS = {
+    "depth": "planar z along the optical axis, float32 metres, 0.0 where no surface was hit",
+    "pose": "cam2world 4x4, OpenCV camera frame (x right, y down, z forward)",
+    "K": "OpenCV pixel-centre convention: pixel (0,0) is centred at (0,0)",
+    "world": "metres, z up; tree-local frame: trunk base at origin, z up, row along x",
+    "labels": LABELS,
+}
+
+
+def mask(labels: np.ndarray, name: str) -> np.ndarray:
+    """Boolean mask of a named class set (trunk, branch, spur, box, tree)."""
+    if name not in MASKS:
+        raise InputError(f"--mask: must be one of {', '.join(MASKS)}, got {name!r}")
+    return np.isin(labels, MASKS[name])
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    """PNG bytes of an (H, W, 3) RGB or (H, W) uint8 image."""
+    arr = img[:, :, ::-1] if img.ndim == 3 else img
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes, rgb: bool) -> np.ndarray:
+    flag = cv2.IMREAD_COLOR if rgb else cv2.IMREAD_UNCHANGED
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
+    if img is None:
+        raise ValueError("not a PNG image")
+    return img[:, :, ::-1].copy() if rgb else img
+
+
+def write_depth_exr(path, depth: np.ndarray) -> None:
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic.atomic_path(path) as tmp:
+        with OpenEXR.File(header, {"Z": np.ascontiguousarray(depth, dtype=np.float32)}) as f:
+            f.write(str(tmp))
+
+
+def read_depth_exr(path) -> np.ndarray:
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        ch = f.channels()
+        key = "Z" if "Z" in ch else next(iter(ch))
+        return np.array(ch[key].pixels, dtype=np.float32)
+
+
+def paths(directory, frame_id: str) -> dict[str, Path]:
+    d = Path(directory)
+    return {"rgb": d / f"{frame_id}.rgb.png", "depth": d / f"{frame_id}.depth.exr",
+            "labels": d / f"{frame_id}.labels.png", "meta": d / f"{frame_id}.json"}
+
+
+def write(directory, frame_id: str, rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, meta: dict) -> None:
+    p = paths(directory, frame_id)
+    atomic.write_bytes(p["rgb"], encode_png(rgb))
+    write_depth_exr(p["depth"], depth)
+    atomic.write_bytes(p["labels"], encode_png(labels.astype(np.uint8)))
+    atomic.write_text(p["meta"], json.dumps(meta, indent=1) + "\n")
+
+
+def read(directory, frame_id: str) -> dict:
+    """A frame as arrays: rgb (H, W, 3) uint8, depth (H, W) float32, labels (H, W) uint8, meta, K, cam2world."""
+    p = paths(directory, frame_id)
+    meta = json.loads(p["meta"].read_text())
+    return {
+        "rgb": decode_png(p["rgb"].read_bytes(), rgb=True),
+        "depth": read_depth_exr(p["depth"]),
+        "labels": decode_png(p["labels"].read_bytes(), rgb=False),
+        "meta": meta,
+        "K": np.array(meta["K"], dtype=np.float64).reshape(3, 3),
+        "cam2world": np.array(meta["cam2world"], dtype=np.float64).reshape(4, 4),
+    }
+
+
+def list_ids(directory) -> list[str]:
+    """Frame ids of the complete frames in a directory, sorted."""
+    return sorted(p.name[:-5] for p in Path(directory).glob("*.json")
+                  if not p.name.startswith(".") and paths(directory, p.name[:-5])["depth"].exists())

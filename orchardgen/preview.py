@@ -1,0 +1,59 @@
+"""Contact sheets: RGB | depth in colour with a scale bar | labels over RGB (OpenCV only)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+# BGR-free: colours below are RGB, one per class id.
+LABEL_COLOURS = np.array([
+    (0, 0, 0), (220, 60, 30), (250, 170, 30), (60, 200, 60), (60, 120, 255), (130, 100, 70), (160, 160, 160),
+    (180, 80, 200)] + [(255, 255, 255)] * 248, dtype=np.uint8)
+
+
+def depth_colour(depth: np.ndarray, lo: float | None = None, hi: float | None = None):
+    """Depth → RGB (turbo, near = red); no-hit pixels black. Returns (image, lo, hi)."""
+    valid = depth > 0
+    if lo is None or hi is None:
+        if valid.any():
+            lo, hi = np.percentile(depth[valid], [1, 99])
+        else:
+            lo, hi = 0.0, 1.0
+        if hi <= lo:
+            hi = lo + 1e-3
+    t = np.clip((depth - lo) / (hi - lo), 0, 1)
+    img = cv2.applyColorMap(((1 - t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
+    img[~valid] = 0
+    return img, float(lo), float(hi)
+
+
+def _scale_bar(height: int, width: int, lo: float, hi: float) -> np.ndarray:
+    bar = np.zeros((height, width, 3), np.uint8)
+    ramp = np.linspace(hi, lo, height)[:, None].repeat(max(1, width // 3), axis=1)
+    col, _, _ = depth_colour(ramp, lo, hi)
+    bar[:, : col.shape[1]] = col
+    scale = max(0.3, height / 500)
+    for frac in (0.0, 0.5, 1.0):
+        y = int(np.clip(frac * (height - 1), 10 * scale, height - 4))
+        value = hi + (lo - hi) * frac
+        cv2.putText(bar, f"{value:.2f}m", (col.shape[1] + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.35 * scale,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return bar
+
+
+def contact_sheet(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """One RGB image: [rgb | depth colour + scale bar | labels blended over rgb]."""
+    H, W = depth.shape
+    dcol, lo, hi = depth_colour(depth)
+    bar = _scale_bar(H, max(48, W // 8), lo, hi)
+    lab = LABEL_COLOURS[labels]
+    over = np.where((labels > 0)[:, :, None], (0.35 * rgb + 0.65 * lab).astype(np.uint8), rgb // 2)
+    sep = np.full((H, 4, 3), 255, np.uint8)
+    return np.concatenate([rgb, sep, dcol, bar, sep, over], axis=1)
+
+
+def write_contact_sheet(path, rgb, depth, labels) -> None:
+    from orchardgen import atomic
+    from orchardgen.frames import encode_png
+
+    atomic.write_bytes(path, encode_png(contact_sheet(rgb, depth, labels)))

@@ -1,0 +1,280 @@
+"""The render worker: ``python -m orchardgen.render.worker JOB.json``.
+
+Runs in a fresh process (never forked after ``import bpy``). Builds the job's scene once, then for each
+frame sets the camera (and box), renders one Cycles image to a 32-bit multilayer EXR with the Z and
+object-index passes (no compositor), reads it back with OpenEXR and writes the frame files. K and the
+pose are read back from the bpy camera, not copied from the job.
+
+Progress goes to stdout as ``PROGRESS <done> <total> <frame_id> <seconds>`` lines.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from orchardgen import camera, frames
+from orchardgen.trees import mesh as meshing
+from orchardgen.trees import model
+from orchardgen.scene import geometry
+
+NO_HIT = 1e9  # Cycles writes 1e10 where a ray hits nothing
+
+
+def linear_to_srgb8(rgb: np.ndarray) -> np.ndarray:
+    """Scene-linear RGB → 8-bit sRGB, as Blender's 'Standard' view transform does."""
+    c = np.clip(rgb, 0.0, 1.0)
+    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
+    return np.floor(s * 255.0 + 0.5).astype(np.uint8)
+
+
+def _object_mesh(obj: dict, segments: int) -> tuple[np.ndarray, np.ndarray]:
+    if "tree" in obj:
+        tree = model.load(obj["tree"])
+        parts = [m for k, m in meshing.tree_meshes(tree, segments).items() if k in obj["kinds"]]
+        V, F, off = [], [], 0
+        for m in parts:
+            V.append(m.vertices)
+            F.append(m.faces + off)
+            off += len(m.vertices)
+        return np.concatenate(V), np.concatenate(F)
+    if "plane" in obj:
+        return geometry.plane(obj["plane"])
+    if "cylinders" in obj:
+        c = obj["cylinders"]
+        m = meshing.frusta(np.array(c["start"]), np.array(c["end"]), np.array(c["radius"]), np.array(c["radius"]),
+                           segments)
+        return m.vertices, m.faces
+    if "sphere" in obj:
+        return geometry.sphere(obj["sphere"]["center"], obj["sphere"]["radius"])
+    if "box" in obj:
+        return geometry.box(obj["box"])
+    raise ValueError(f"object {obj.get('name')!r} has no geometry")
+
+
+def _bpy_object(bpy, name: str, V: np.ndarray, F: np.ndarray, smooth: bool):
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(len(V))
+    me.vertices.foreach_set("co", V.astype(np.float32).ravel())
+    me.loops.add(F.size)
+    me.loops.foreach_set("vertex_index", F.astype(np.int32).ravel())
+    me.polygons.add(len(F))
+    me.polygons.foreach_set("loop_start", np.arange(0, F.size, 3, dtype=np.int32))
+    if smooth:
+        me.polygons.foreach_set("use_smooth", np.ones(len(F), dtype=bool))
+    me.update(calc_edges=True)
+    me.validate(verbose=False)
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def _matrix(m) -> "object":
+    from mathutils import Matrix
+
+    return Matrix([list(map(float, row)) for row in m])
+
+
+def configure(bpy, scene, s: dict) -> None:
+    from orchardgen.render import compat
+
+    scene.render.engine = "CYCLES"
+    cyc = scene.cycles
+    cyc.device = "CPU"
+    cyc.samples = int(s["samples"])
+    cyc.use_adaptive_sampling = False
+    cyc.use_denoising = s["denoise"] == "oidn"
+    if cyc.use_denoising:
+        cyc.denoiser = "OPENIMAGEDENOISE"
+    cyc.seed = int(s["cycles_seed"])
+    cyc.use_animated_seed = False
+    cyc.max_bounces = int(s["max_bounces"])
+    for attr in ("diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
+                 "transparent_max_bounces"):
+        setattr(cyc, attr, min(getattr(cyc, attr), int(s["max_bounces"])))
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = int(s["threads"])
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = 1.0
+    scene.render.pixel_aspect_y = 1.0
+    scene.render.film_transparent = False
+    scene.render.use_persistent_data = True
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    vl = scene.view_layers[0]
+    vl.use_pass_z = True
+    vl.use_pass_object_index = True
+    compat.set_multilayer_exr(scene.render.image_settings)
+
+
+def build_scene(bpy, job: dict):
+    from orchardgen.render import compat
+    from orchardgen.render.materials import scene_materials
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    configure(bpy, scene, job["settings"])
+    light = job["lighting"]
+    world = bpy.data.worlds.new("world")
+    scene.world = world
+    compat.set_world_color(world, light["world_color"], light["world_strength"])
+    if light.get("sun"):
+        sun = light["sun"]
+        ld = bpy.data.lights.new("sun", type="SUN")
+        ld.energy = sun["strength"]
+        ld.color = sun["color"]
+        ld.angle = np.radians(sun["angle_deg"])
+        ob = bpy.data.objects.new("sun", ld)
+        scene.collection.objects.link(ob)
+        z = np.asarray(sun["direction_to_sun"], dtype=np.float64)  # a sun lamp shines along its local -z
+        x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.999 else np.array([1.0, 0.0, 0.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2] = x, y, z
+        ob.matrix_world = _matrix(m)
+    mats = scene_materials(job["bark"])
+    seg = int(job["settings"]["segments"])
+    for obj in job["objects"]:
+        V, F = _object_mesh(obj, seg)
+        if "to_world" in obj:
+            V = geometry.transform(V, np.asarray(obj["to_world"]))
+        ob = _bpy_object(bpy, obj["name"], V, F, smooth="tree" in obj or "cylinders" in obj)
+        ob.pass_index = int(obj["class_id"])
+        ob.data.materials.append(mats[obj.get("material", "grey")])
+    box = None
+    if job.get("box"):
+        V, F = geometry.box(job["box"]["size"])
+        box = _bpy_object(bpy, "box_anchor", V, F, smooth=False)
+        box.pass_index = int(job["box"]["class_id"])
+        box.data.materials.append(mats["metal"])
+    cam_data = bpy.data.cameras.new("camera")
+    cam_data.type = "PERSP"
+    cam_data.clip_start = 0.02
+    cam_data.clip_end = 1000.0
+    cam = bpy.data.objects.new("camera", cam_data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    return scene, cam, box
+
+
+def set_camera(scene, cam, lens: dict, cam2world_cv) -> None:
+    d = cam.data
+    d.lens = lens["lens_mm"]
+    d.sensor_width = lens["sensor_width_mm"]
+    d.sensor_height = lens["sensor_height_mm"]
+    d.sensor_fit = lens["sensor_fit"]
+    d.shift_x = lens["shift_x"]
+    d.shift_y = lens["shift_y"]
+    scene.render.resolution_x = int(lens["width"])
+    scene.render.resolution_y = int(lens["height"])
+    cam.matrix_world = _matrix(np.asarray(cam2world_cv) @ camera.FLIP)
+
+
+def camera_from_bpy(scene, cam) -> tuple[np.ndarray, np.ndarray, camera.Lens]:
+    """K and OpenCV cam2world derived from what Blender will render with."""
+    d, r = cam.data, scene.render
+    lens = camera.Lens(lens_mm=d.lens, sensor_width_mm=d.sensor_width, sensor_height_mm=d.sensor_height,
+                       sensor_fit=d.sensor_fit, width=r.resolution_x * r.resolution_percentage // 100,
+                       height=r.resolution_y * r.resolution_percentage // 100, shift_x=d.shift_x, shift_y=d.shift_y,
+                       pixel_aspect=r.pixel_aspect_y / r.pixel_aspect_x)
+    mw = np.array([list(row) for row in cam.matrix_world], dtype=np.float64)
+    return camera.intrinsics(lens), mw @ camera.FLIP, lens
+
+
+def read_exr(path, names: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        ch = {}
+        for part in f.parts:
+            for k, v in part.channels.items():
+                ch[k] = v.pixels
+    rgb = linear_to_srgb8(np.stack([ch[names["R"]], ch[names["G"]], ch[names["B"]]], axis=2))
+    z = np.asarray(ch[names["Z"]], dtype=np.float32)
+    depth = np.where(z < NO_HIT, z, 0.0).astype(np.float32)
+    labels = np.rint(np.asarray(ch[names["index"]])).astype(np.uint8)
+    return rgb, depth, labels
+
+
+def run(job: dict) -> None:
+    t_start = time.perf_counter()
+    import bpy
+
+    from orchardgen.render import compat
+
+    t_import = time.perf_counter() - t_start
+    t0 = time.perf_counter()
+    scene, cam, box = build_scene(bpy, job)
+    t_build = time.perf_counter() - t0
+    names = compat.exr_channel_names()
+    out = Path(job["out_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".render-", dir=out))
+    total = len(job["frames"])
+    try:
+        for i, fr in enumerate(job["frames"]):
+            t_frame = time.perf_counter()
+            set_camera(scene, cam, fr["lens"], fr["cam2world"])
+            if box is not None:
+                present = fr["box_to_world"] is not None
+                box.hide_render = not present
+                if present:
+                    box.matrix_world = _matrix(fr["box_to_world"])
+            bpy.context.view_layer.update()
+            K, cam2world, lens = camera_from_bpy(scene, cam)
+            exr = tmp / f"{i:05d}.exr"
+            scene.render.filepath = str(exr)
+            t0 = time.perf_counter()
+            bpy.ops.render.render(write_still=True)
+            t_render = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            rgb, depth, labels = read_exr(exr, names)
+            exr.unlink()
+            t_read = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            meta = dict(fr["meta"])
+            meta.update({
+                "K": K.tolist(),
+                "cam2world": cam2world.tolist(),
+                "box_to_world": fr["box_to_world"],
+                "lens": lens.to_dict(),
+                "conventions": job["conventions"],
+                "render": dict(job["settings"]),
+                "lighting": job["lighting"],
+                "recipe": job["recipe"],
+                "versions": {"orchardgen": job["orchardgen_version"], "bpy": bpy.app.version_string},
+            })
+            timings = {"render_s": t_render, "exr_read_s": t_read}
+            meta["timings"] = timings
+            frames.write(out, fr["frame_id"], rgb, depth, labels, meta)
+            timings["encode_s"] = time.perf_counter() - t0
+            timings["frame_s"] = time.perf_counter() - t_frame
+            print(f"PROGRESS {i + 1} {total} {fr['frame_id']} {timings['frame_s']:.3f}", flush=True)
+            print("TIMING " + json.dumps({"frame_id": fr["frame_id"], **timings}), flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print("SCENE " + json.dumps({"import_bpy_s": t_import, "build_s": t_build,
+                                  "total_s": time.perf_counter() - t_start}), flush=True)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m orchardgen.render.worker JOB.json", file=sys.stderr)
+        return 2
+    job = json.loads(Path(argv[0]).read_text())
+    run(job)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Render jobs: everything one Blender process needs to build one scene (tree × camera set) and render
+all of its cameras, as a JSON-serialisable dict. Built here, in the core, so that every choice (seeds,
+lighting, placement, cameras, the box) is made and recorded before Blender starts.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from orchardgen import __version__, camera
+from orchardgen.errors import InputError
+from orchardgen.frames import CONVENTIONS, LABELS
+from orchardgen.scene.recipe import BARK_MATERIALS, CameraSet, SceneRecipe
+from orchardgen.scene.shots import expand, name_key
+
+JOB_VERSION = 1
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
+
+
+def cpu_threads() -> int:
+    """Threads for Cycles: SLURM_CPUS_PER_TASK when set, else this process's CPU affinity."""
+    v = os.environ.get("SLURM_CPUS_PER_TASK", "").strip()
+    if v.isdigit() and int(v) > 0:
+        return int(v)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def find_textures(texture_dir) -> dict:
+    """A user's bark texture folder: one colour image and one normal map, picked by name."""
+    d = Path(texture_dir)
+    if not d.is_dir():
+        raise InputError(f"--texture-dir: {texture_dir}: no such directory")
+    images = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def pick(words, what):
+        hits = [p for p in images if any(w in p.stem.lower() for w in words)]
+        if not hits:
+            raise InputError(f"--texture-dir: {texture_dir}: no {what} image (a name containing"
+                             f" {' or '.join(repr(w) for w in words)})")
+        return str(hits[0].resolve())
+
+    normal = pick(("normal", "nrm", "nor"), "normal-map")
+    colour = pick(("color", "colour", "diff", "albedo", "base"), "colour")
+    return {"color": colour, "normal": normal}
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    m = np.eye(4)
+    m[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return m
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    m = np.eye(4)
+    m[1:3, 1:3] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return m
+
+
+def _translate(p) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = p
+    return m
+
+
+def tree_to_world(recipe: SceneRecipe) -> np.ndarray:
+    """Tree-local → world: lean ``tilt_deg`` towards +y (the trellis), turn ``yaw_deg``, then place."""
+    t = recipe.tree
+    return _translate(t.position) @ _rot_z(t.yaw_deg) @ _rot_x(-t.tilt_deg)
+
+
+def lighting(recipe: SceneRecipe, rng: np.random.Generator) -> dict:
+    """World colour/strength and an optional sun, with the recipe's seeded variation."""
+    var = recipe.lighting.variation
+    preset = recipe.lighting.preset
+
+    def jitter(x, scale=1.0):
+        return float(x * (1.0 + var * scale * rng.uniform(-1.0, 1.0)))
+
+    def sun(elev_range, strength, colour):
+        el = np.radians(rng.uniform(*elev_range))
+        az = np.radians(rng.uniform(0.0, 360.0))
+        towards_sun = [float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el))]
+        return {"direction_to_sun": towards_sun, "strength": jitter(strength), "color": colour, "angle_deg": 1.0}
+
+    if preset == "overcast":
+        col = [float(np.clip(c * (1.0 + 0.3 * var * rng.uniform(-1, 1)), 0, 1)) for c in (0.7, 0.75, 0.82)]
+        return {"preset": preset, "world_color": col, "world_strength": jitter(0.5), "sun": None}
+    if preset == "sun":
+        return {"preset": preset, "world_color": [0.55, 0.65, 0.85], "world_strength": jitter(0.35),
+                "sun": sun((25.0, 65.0), 3.0, [1.0, 0.97, 0.9])}
+    return {"preset": preset, "world_color": [0.35, 0.4, 0.55], "world_strength": jitter(0.08),
+            "sun": sun((3.0, 12.0), 0.6, [1.0, 0.75, 0.5])}
+
+
+def _trellis(recipe: SceneRecipe) -> list[dict]:
+    tr = recipe.trellis
+    if not tr.enabled:
+        return []
+    half = tr.length / 2.0
+    n = int(np.floor(half / tr.post_spacing + 0.5))
+    xs = (np.arange(-n, n) + 0.5) * tr.post_spacing  # posts between trees, never through the trunk
+    xs = xs[np.abs(xs) <= half]
+    posts = {"start": [[float(x), tr.post_y, 0.0] for x in xs],
+             "end": [[float(x), tr.post_y, tr.post_height] for x in xs],
+             "radius": [tr.post_diameter / 2.0] * len(xs)}
+    zs = [tr.wire_lowest + j * tr.wire_spacing for j in range(tr.wire_count)]
+    zs = [z for z in zs if z <= tr.post_height]
+    wires = {"start": [[-half, tr.post_y, z] for z in zs], "end": [[half, tr.post_y, z] for z in zs],
+             "radius": [tr.wire_diameter / 2.0] * len(zs)}
+    out = []
+    if len(xs):
+        out.append({"name": "posts", "class_id": LABELS["trellis"], "cylinders": posts, "material": "post"})
+    if zs:
+        out.append({"name": "wires", "class_id": LABELS["trellis"], "cylinders": wires, "material": "wire"})
+    return out
+
+
+def box_to_world(recipe: SceneRecipe, K: np.ndarray, cam2world: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The box anchor's pose: face towards the camera at ``distance``, face centre at ``frame_position``
+    (fractions of the image), box axes along the camera's (x right, y down, z forward)."""
+    b = recipe.box
+    u = b.frame_position[0] * (width - 1)
+    v = b.frame_position[1] * (height - 1)
+    z_face = b.distance
+    x = (u - K[0, 2]) / K[0, 0] * z_face
+    y = (v - K[1, 2]) / K[1, 1] * z_face
+    return cam2world @ _translate([x, y, z_face + b.size[2] / 2.0])
+
+
+def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed: int, samples: int,
+          gt_only: bool = False, material: str | None = None, texture_dir=None, denoise: str | None = None,
+          threads: int | None = None, extra_objects: list[dict] | None = None) -> dict:
+    """The job for one (tree, camera set) scene."""
+    material = material or recipe.tree.material
+    if material not in BARK_MATERIALS and texture_dir is None:
+        raise InputError(f"--material: must be one of {', '.join(BARK_MATERIALS)}, got {material!r}")
+    textures = find_textures(texture_dir) if texture_dir is not None else None
+    if textures is not None:
+        material = Path(texture_dir).name.replace(" ", "_") or "texture"
+    prefix = f"{tree.tree_id}.{material}"
+    scene_rng = np.random.default_rng(np.random.SeedSequence(
+        seed, spawn_key=(name_key("scene"), name_key(tree.tree_id), name_key(material), name_key(cs.name))))
+    light = lighting(recipe, scene_rng)
+    t2w = tree_to_world(recipe)
+
+    objects = [{"name": f"tree_{k}", "class_id": LABELS[k], "tree": str(Path(tree_path).resolve()), "kinds": [k],
+                "to_world": t2w.tolist(), "material": "bark"} for k in ("trunk", "branch", "spur")
+               if np.any(tree.kind == {"trunk": 1, "branch": 2, "spur": 3}[k])]
+    if recipe.ground.enabled:
+        objects.append({"name": "ground", "class_id": LABELS["ground"], "plane": recipe.ground.size,
+                        "material": "ground"})
+    objects += _trellis(recipe)
+    for i, npath in enumerate(recipe.neighbours.trees):
+        k = i // 2 + 1
+        x = recipe.neighbours.spacing * k * (1 if i % 2 == 0 else -1)
+        yaw = float(scene_rng.uniform(0, 360)) if recipe.tree.yaw_deg == 0 else recipe.tree.yaw_deg
+        m = _translate([x, recipe.tree.position[1], recipe.tree.position[2]]) @ _rot_z(yaw) @ _rot_x(-recipe.tree.tilt_deg)
+        objects.append({"name": f"neighbour_{i}", "class_id": LABELS["other_trees"], "tree": npath,
+                        "kinds": ["trunk", "branch", "spur"], "to_world": m.tolist(), "material": "bark"})
+    objects += list(extra_objects or [])
+
+    settings = {
+        "samples": 1 if gt_only else samples,
+        "denoise": "none" if gt_only else (denoise or recipe.render.denoise),
+        "max_bounces": 0 if gt_only else recipe.render.max_bounces,
+        "cycles_seed": int(seed % (2**31)),
+        "threads": int(threads or cpu_threads()),
+        "segments": recipe.render.segments,
+        "gt_only": gt_only,
+        "device": "cpu",
+    }
+    frames = []
+    for v in expand(cs, seed):
+        K = camera.intrinsics(v.lens)
+        box = box_to_world(recipe, K, v.cam2world, v.lens.width, v.lens.height) if v.box else None
+        frames.append({
+            "frame_id": v.frame_id(prefix),
+            "lens": v.lens.to_dict(),
+            "cam2world": v.cam2world.tolist(),
+            "box_to_world": None if box is None else box.tolist(),
+            "meta": {
+                "frame_id": v.frame_id(prefix), "tree_id": tree.tree_id, "material": material,
+                "camera_set": cs.name, "shot": v.shot, "view": v.view, "group_id": v.group_id(prefix),
+                "width": v.lens.width, "height": v.lens.height, "tree_to_world": t2w.tolist(),
+                "box_present": v.box, "box_size": list(recipe.box.size) if v.box else None, "seed": seed,
+                "camera_model": "pinhole", "depth_kind": "planar",
+            },
+        })
+    return {
+        "job_version": JOB_VERSION,
+        "orchardgen_version": __version__,
+        "out_dir": str(Path(out_dir).resolve()),
+        "recipe": {"name": recipe.name, "path": str(recipe.path), "sha256": recipe.digest()},
+        "conventions": CONVENTIONS,
+        "settings": settings,
+        "lighting": light,
+        "bark": {"name": material, "textures": textures},
+        "objects": objects,
+        "box": {"size": list(recipe.box.size), "class_id": LABELS["box"]} if cs.box else None,
+        "frames": frames,
+    }

@@ -1,0 +1,126 @@
+"""Expand a camera set's shot generators into camera views (numpy only; no Blender).
+
+World frame: the tree's trunk base at the origin, z up, the row along x; cameras stand on the −y side
+(in front of the trellis plane) and look towards +y.
+
+* ``levels``: one pose per height, straight in front of the trunk at ``distance``.
+* ``arc``: per height, ``poses`` cameras evenly over ±``half_angle_deg`` around the trunk base's
+  vertical axis at ``distance``.
+* ``multiview``: per height, ``groups`` group centres over ±``half_angle_deg``; each group holds
+  ``pairs`` stereo pairs ``pair_spacing_deg`` apart. Each pair is one shot; the pairs of a group share
+  a group id and their views are numbered 0 … 2·pairs−1 (pair k: 2k left, 2k+1 right).
+* ``fixed``: explicit positions and targets.
+
+Every pose looks at the trunk axis at ``target_height`` (default: the camera's own height, a level
+view). ``offset_max`` adds a seeded random offset (uniform direction, length uniform in
+[0, offset_max]) to the rig position; the offset depends on (seed, camera set, shot) only, so the
+same seed gives the same cameras for every tree. ``stereo_baseline`` splits a pose into views ``l``
+and ``r`` at ∓baseline/2 along the camera's right axis (plus ``c`` with ``stereo_centre``); a mono pose
+is view ``c``.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from orchardgen.camera import Lens, look_at
+from orchardgen.scene.recipe import CameraSet, ShotGen
+
+
+@dataclass(frozen=True)
+class View:
+    camera_set: str
+    shot: int
+    view: str
+    group: int  # index of the stereo/multi-view group within the camera set
+    cam2world: np.ndarray  # OpenCV camera-to-world, 4×4
+    lens: Lens
+    box: bool
+
+    def frame_id(self, prefix: str) -> str:
+        return f"{prefix}.{self.camera_set}.{self.shot:04d}.{self.view}"
+
+    def group_id(self, prefix: str) -> str:
+        return f"{prefix}.{self.camera_set}.g{self.group:04d}"
+
+
+def name_key(name: str) -> int:
+    """A stable 32-bit number for a name, for SeedSequence spawn keys."""
+    return zlib.crc32(name.encode("utf-8"))
+
+
+def _offset(seed: int, camera_set: str, shot: int, offset_max: float) -> np.ndarray:
+    if offset_max <= 0:
+        return np.zeros(3)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(name_key(camera_set), shot)))
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    return d * rng.uniform(0.0, offset_max)
+
+
+def _ring(distance: float, angle_deg: float, height: float) -> np.ndarray:
+    a = np.radians(angle_deg)
+    return np.array([distance * np.sin(a), -distance * np.cos(a), height])
+
+
+def _angles(n: int, half: float) -> np.ndarray:
+    return np.zeros(1) if n == 1 else np.linspace(-half, half, n)
+
+
+def _rigs(g: ShotGen):
+    """(position, target, group-local pair index or None) for each pose of a generator, in order."""
+    if g.type == "fixed":
+        for i, p in enumerate(g.positions):
+            yield np.array(p), np.array(g.targets[i if len(g.targets) > 1 else 0]), None, None
+        return
+    for h in g.heights:
+        th = h if g.target_height is None else g.target_height
+        target = np.array([0.0, 0.0, th])
+        if g.type == "levels":
+            yield _ring(g.distance, 0.0, h), target, None, None
+        elif g.type == "arc":
+            for a in _angles(g.poses, g.half_angle_deg):
+                yield _ring(g.distance, a, h), target, None, None
+        else:  # multiview
+            for gi, centre in enumerate(_angles(g.groups, g.half_angle_deg)):
+                for k in range(g.pairs):
+                    a = centre + (k - (g.pairs - 1) / 2.0) * g.pair_spacing_deg
+                    yield _ring(g.distance, a, h), target, gi, k
+
+
+def expand(cs: CameraSet, seed: int) -> list[View]:
+    """All views of a camera set, in a stable order (shot by shot, views within a shot)."""
+    W, H = cs.resolution
+    i = cs.intrinsics
+    lens = Lens(lens_mm=i.lens_mm, sensor_width_mm=i.sensor_width_mm, sensor_height_mm=i.sensor_height_mm,
+                sensor_fit=i.sensor_fit, width=W, height=H, shift_x=i.shift[0], shift_y=i.shift[1])
+    views: list[View] = []
+    shot = 0
+    group = -1
+    for g in cs.shots:
+        last_group_key = None
+        for pos, target, gi, k in _rigs(g):
+            off = _offset(seed, cs.name, shot, g.offset_max)
+            rig = look_at(pos + off, target)
+            right = rig[:3, 0]
+            if gi is None:
+                group += 1
+            elif (id(g), pos[2], gi) != last_group_key:
+                group += 1
+                last_group_key = (id(g), pos[2], gi)
+            if g.type == "multiview":
+                names = [(str(2 * k), -0.5), (str(2 * k + 1), 0.5)]
+            elif g.stereo_baseline > 0:
+                names = ([("c", 0.0)] if g.stereo_centre else []) + [("l", -0.5), ("r", 0.5)]
+            else:
+                names = [("c", 0.0)]
+            for name, side in names:
+                m = rig.copy()
+                m[:3, 3] += right * side * g.stereo_baseline
+                views.append(View(camera_set=cs.name, shot=shot, view=name, group=group, cam2world=m, lens=lens,
+                                  box=cs.box))
+            shot += 1
+    return views
