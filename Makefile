@@ -8,7 +8,10 @@ STAMP  := $(VENV)/.orchardgen-installed
 DATA   ?= data/default
 PYTEST_ARGS ?=
 
-.PHONY: setup dataset train test bench trees clean
+VENV42 := .venv-blender42
+BPY42  ?= 4.2.23
+
+.PHONY: setup dataset train test test-blender42 bench trees clean
 
 setup: $(STAMP)
 
@@ -30,8 +33,19 @@ train: setup
 test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
+# The render tests on Blender 4.2 LTS, in a venv of their own.
+$(VENV42)/.installed: pyproject.toml
+	@test -x $(VENV42)/bin/python || $(PYTHON) -m venv $(VENV42)
+	$(VENV42)/bin/python -m pip install --quiet --upgrade pip==24.3.1
+	$(VENV42)/bin/python -m pip install --quiet -e '.[test]' bpy==$(BPY42)
+	@touch $@
+
+test-blender42: $(VENV42)/.installed
+	$(VENV42)/bin/python -m pytest -q -m blender $(PYTEST_ARGS)
+
 bench: setup
 	$(PY) bench/mesh_speed.py
+	$(PY) bench/render_speed.py
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup
@@ -40,4 +54,4 @@ trees: setup
 	$(VENV)/bin/orchardgen trees generate --arch tiny --count 1 --seed 0 --out trees
 
 clean:
-	rm -rf $(VENV) .pytest_cache build *.egg-info
+	rm -rf $(VENV) $(VENV42) .pytest_cache build *.egg-info

@@ -12,16 +12,17 @@ LABEL_COLOURS = np.array([
 
 
 def depth_colour(depth: np.ndarray, lo: float | None = None, hi: float | None = None):
-    """Depth → RGB (turbo, near = red); no-hit pixels black. Returns (image, lo, hi)."""
+    """Depth → RGB (turbo on log depth, near = red); no-hit pixels black. Returns (image, lo, hi)."""
     valid = depth > 0
     if lo is None or hi is None:
         if valid.any():
-            lo, hi = np.percentile(depth[valid], [1, 99])
+            lo, hi = (float(x) for x in np.percentile(depth[valid], [0.5, 99.5]))
         else:
-            lo, hi = 0.0, 1.0
-        if hi <= lo:
-            hi = lo + 1e-3
-    t = np.clip((depth - lo) / (hi - lo), 0, 1)
+            lo, hi = 0.1, 1.0
+        if hi <= lo * 1.001:
+            hi = lo * 1.001 + 1e-3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip((np.log(np.maximum(depth, 1e-6)) - np.log(lo)) / (np.log(hi) - np.log(lo)), 0, 1)
     img = cv2.applyColorMap(((1 - t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
     img[~valid] = 0
     return img, float(lo), float(hi)
@@ -29,13 +30,13 @@ def depth_colour(depth: np.ndarray, lo: float | None = None, hi: float | None = 
 
 def _scale_bar(height: int, width: int, lo: float, hi: float) -> np.ndarray:
     bar = np.zeros((height, width, 3), np.uint8)
-    ramp = np.linspace(hi, lo, height)[:, None].repeat(max(1, width // 3), axis=1)
+    ramp = np.geomspace(hi, lo, height)[:, None].repeat(max(1, width // 3), axis=1)
     col, _, _ = depth_colour(ramp, lo, hi)
     bar[:, : col.shape[1]] = col
     scale = max(0.3, height / 500)
-    for frac in (0.0, 0.5, 1.0):
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
         y = int(np.clip(frac * (height - 1), 10 * scale, height - 4))
-        value = hi + (lo - hi) * frac
+        value = float(ramp[int(frac * (height - 1)), 0])
         cv2.putText(bar, f"{value:.2f}m", (col.shape[1] + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.35 * scale,
                     (255, 255, 255), 1, cv2.LINE_AA)
     return bar
