@@ -56,10 +56,11 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import render, trees
+    from orchardgen.commands import dataset, render, trees
 
     cli.add_command(trees.group)
     cli.add_command(render.render)
+    cli.add_command(dataset.group)
 
 
 _register()

@@ -5,7 +5,8 @@ frame sets the camera (and box), renders one Cycles image to a 32-bit multilayer
 object-index passes (no compositor), reads it back with OpenEXR and writes the frame files. K and the
 pose are read back from the bpy camera, not copied from the job.
 
-Progress goes to stdout as ``PROGRESS <done> <total> <frame_id> <seconds>`` lines.
+Progress goes to stdout as ``PROGRESS <done> <total> <frame_id> <seconds>`` lines. With ``"resume": true``
+in the job, frames already complete in the output directory (their JSON exists) are not rendered again.
 """
 
 from __future__ import annotations
@@ -222,6 +223,10 @@ def run(job: dict) -> None:
     total = len(job["frames"])
     try:
         for i, fr in enumerate(job["frames"]):
+            if job.get("resume") and frames.paths(out, fr["frame_id"])["meta"].exists():
+                # Complete from an earlier, interrupted run (the JSON is written last).
+                print(f"PROGRESS {i + 1} {total} {fr['frame_id']} 0.000", flush=True)
+                continue
             t_frame = time.perf_counter()
             set_camera(scene, cam, fr["lens"], fr["cam2world"])
             if box is not None:

@@ -1,0 +1,257 @@
+"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import click
+
+from orchardgen.errors import InputError
+
+log = logging.getLogger("orchardgen.dataset")
+
+
+@click.group("dataset")
+def group() -> None:
+    """Tree-split Parquet datasets: plan and build (locally or as a SLURM array), then check and read."""
+
+
+def _estimate(plan: dict, data_dir: Path) -> dict:
+    """Time a short render of the plan's first task (2 frames) and scale it to the whole plan."""
+    from dataclasses import replace
+
+    from orchardgen.scene import job as jobs
+    from orchardgen.scene import recipe as scene_recipes
+    from orchardgen.scene.run import run_job
+    from orchardgen.trees import model
+
+    task = plan["tasks"][0]
+    scene = scene_recipes.load(plan["scene"]["path"])
+    cs = scene.camera_sets[task["camera_set"]]
+    if plan["render"].get("resolution"):
+        cs = replace(cs, resolution=tuple(plan["render"]["resolution"]))
+    tree_path = data_dir / task["tree_file"]
+    threads = jobs.cpu_threads()
+    with tempfile.TemporaryDirectory(prefix=".estimate-", dir=data_dir) as tmp:
+        job = jobs.build(scene, model.load(tree_path), tree_path, cs, out_dir=tmp, seed=task["seed"],
+                         samples=plan["render"]["samples"], gt_only=plan["render"]["gt_only"],
+                         material=task["material"], denoise=plan["render"]["denoise"], threads=threads)
+        job["frames"] = job["frames"][:2]
+        res = run_job(job, Path(tmp) / ".job.json")
+    per_frame = sum(f["frame_s"] for f in res["frames"]) / len(res["frames"])
+    per_task = res["process_s"] - sum(f["frame_s"] for f in res["frames"])
+    frames, tasks = plan["totals"]["frames"], plan["totals"]["tasks"]
+    wall = per_frame * frames + per_task * tasks
+    return {"threads": threads, "seconds_per_frame": per_frame, "seconds_per_task_overhead": per_task,
+            "cpu_hours": wall * threads / 3600.0, "wall_hours_one_process": wall / 3600.0}
+
+
+@group.command("plan")
+@click.argument("recipe")
+@click.option("--out", required=True, help="Dataset directory (receives plan.json and trees/).")
+@click.option("--estimate/--no-estimate", default=True, show_default=True,
+              help="Time a short render to estimate CPU hours.")
+def plan_cmd(recipe, out, estimate) -> None:
+    """Expand a dataset recipe into tasks (tree × material × camera set) and write DATA/plan.json."""
+    from orchardgen.dataset.build import prepare
+
+    _, plan = prepare(recipe, out)
+    t = plan["totals"]
+    splits = ", ".join(f"{k} {len(v)}" for k, v in plan["splits"].items())
+    click.echo(f"plan {Path(out) / 'plan.json'}: {t['tasks']} tasks, {t['frames']} frames, {t['trees']} trees"
+               f" ({splits})")
+    if estimate:
+        e = _estimate(plan, Path(out))
+        click.echo(f"estimate: {e['seconds_per_frame']:.2f} s per frame and {e['seconds_per_task_overhead']:.1f} s per"
+                   f" task on {e['threads']} threads -> {e['cpu_hours']:.3g} CPU hours"
+                   f" ({e['wall_hours_one_process']:.3g} h in one process)")
+
+
+def _default_task_index(task_index):
+    if task_index is not None:
+        return task_index
+    env = os.environ.get("SLURM_ARRAY_TASK_ID", "").strip()
+    if env:
+        if not env.isdigit():
+            raise InputError(f"SLURM_ARRAY_TASK_ID: must be a non-negative integer, got {env!r}")
+        return int(env)
+    return 0
+
+
+@group.command("build")
+@click.argument("recipe")
+@click.option("--out", required=True, help="Dataset directory.")
+@click.option("--task-index", type=click.IntRange(min=0), help="This array task (default $SLURM_ARRAY_TASK_ID, else 0).")
+@click.option("--num-tasks", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Array size: task i runs planned tasks i, i+N, i+2N, …")
+@click.option("--jobs", "jobs_n", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Local render processes at once (threads are shared between them).")
+@click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
+def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed) -> None:
+    """Render this array task's share of the plan into shards; resumes; finalizes when all is done."""
+    from orchardgen.dataset.build import build
+
+    idx = _default_task_index(task_index)
+    if idx >= num_tasks:
+        raise InputError(f"--task-index: must be in 0..{num_tasks - 1}, got {idx}")
+    r = build(recipe, out, task_index=idx, num_tasks=num_tasks, jobs_n=jobs_n, retry_failed=retry_failed)
+    click.echo(f"array task {idx}/{num_tasks}: {r['selected']} tasks: {r['skipped']} already done, {r['ran']} rendered,"
+               f" {r['failed']} failed" + (f", {r['failed_before']} failed before (use --retry-failed)"
+                                           if r["failed_before"] else ""))
+    if r["all_done"]:
+        click.echo(f"every task is done: wrote {Path(out) / 'dataset.json'}")
+    if r["failed"]:
+        raise SystemExit(1)
+
+
+@group.command("submit")
+@click.argument("recipe")
+@click.option("--out", required=True, help="Dataset directory.")
+@click.option("--executor", type=click.Choice(["slurm", "local"]), default="slurm", show_default=True)
+@click.option("--array-size", type=click.IntRange(min=1), help="Array jobs (default: one per task, at most 1000).")
+@click.option("--partition")
+@click.option("--cpus", type=click.IntRange(min=1), help="CPUs per array job.")
+@click.option("--gpus", type=click.IntRange(min=0), help="GPUs per array job.")
+@click.option("--time", "time_min", type=click.IntRange(min=1), help="Time limit per array job (minutes).")
+@click.option("--mem", "mem_gb", type=click.IntRange(min=1), help="Memory per array job (GB).")
+@click.option("--parallelism", type=click.IntRange(min=1), help="At most this many array jobs at once.")
+@click.option("--emit-sbatch", type=click.Path(dir_okay=False), help="Write a plain sbatch --array script instead.")
+@click.option("--wait", is_flag=True, help="Wait for the jobs and report their results.")
+def submit_cmd(recipe, out, executor, array_size, partition, cpus, gpus, time_min, mem_gb, parallelism, emit_sbatch,
+               wait) -> None:
+    """Submit the plan as a job array through submitit (or write an sbatch script)."""
+    from orchardgen.dataset import submit
+    from orchardgen.dataset.build import prepare
+
+    _, plan = prepare(recipe, out)
+    n = array_size or min(plan["totals"]["tasks"], 1000)
+    kw = dict(partition=partition, cpus=cpus, gpus=gpus, time_min=time_min, mem_gb=mem_gb, parallelism=parallelism)
+    if emit_sbatch:
+        (Path(out) / "logs" / "slurm").mkdir(parents=True, exist_ok=True)
+        submit.write_sbatch(emit_sbatch, submit.sbatch_script(recipe, out, array_size=n, **kw))
+        click.echo(f"wrote {emit_sbatch}: sbatch {emit_sbatch}  ({n} array tasks for {plan['totals']['tasks']} tasks)")
+        return
+    jobs = submit.submit(recipe, out, executor=executor, array_size=n, **kw)
+    click.echo(f"submitted {len(jobs)} array jobs ({executor}): {jobs[0].job_id.split('_')[0]}")
+    if wait:
+        failed = 0
+        for j in jobs:
+            try:
+                r = j.result()
+                click.echo(f"  {j.job_id}: {r['ran']} rendered, {r['skipped']} skipped, {r['failed']} failed")
+                failed += r["failed"]
+            except Exception as exc:  # the job itself died
+                click.echo(f"  {j.job_id}: failed: {str(exc).splitlines()[-1] if str(exc) else exc!r}", err=True)
+                failed += 1
+        if failed:
+            raise SystemExit(1)
+
+
+@group.command("status")
+@click.argument("data")
+@click.option("--full", is_flag=True, help="Also check every shard's sha256.")
+@click.option("--json", "as_json", is_flag=True)
+def status_cmd(data, full, as_json) -> None:
+    """Tasks done, failed and missing."""
+    from orchardgen.dataset.build import status
+
+    st = status(data, full=full)
+    if as_json:
+        click.echo(json.dumps(st, indent=1))
+        return
+    click.echo(f"{st['tasks']} tasks: {len(st['done'])} done, {len(st['failed'])} failed, {len(st['missing'])} missing")
+    for name in ("failed", "missing"):
+        for tid in st[name]:
+            click.echo(f"  {name:8s} {tid}")
+
+
+@group.command("finalize")
+@click.argument("data")
+def finalize_cmd(data) -> None:
+    """Write DATA/dataset.json from the plan and the shards' sidecars (every task must be done)."""
+    from orchardgen.dataset.manifest import finalize
+
+    doc = finalize(data)
+    click.echo(f"wrote {Path(data) / 'dataset.json'}: {doc['totals']['shards']} shards, {doc['totals']['frames']} frames")
+
+
+@group.command("validate")
+@click.argument("data")
+@click.option("--sample-every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Check the decoded content of every k-th frame (files and checksums are always checked).")
+def validate_cmd(data, sample_every) -> None:
+    """Footers, sha256, row counts, page checksums, per-frame sanity, split by tree. Exit 1 if anything is wrong."""
+    from orchardgen.dataset.validate import validate
+
+    problems = validate(data, sample_every)
+    if problems:
+        for p in problems:
+            click.echo(f"INVALID {p}")
+        click.echo(f"{data}: {len(problems)} problem(s)", err=True)
+        raise SystemExit(1)
+    click.echo(f"{data}: valid")
+
+
+@group.command("info")
+@click.argument("data")
+@click.option("--json", "as_json", is_flag=True)
+def info_cmd(data, as_json) -> None:
+    """Frames by split, tree, camera set and material; bytes on disk."""
+    from orchardgen.dataset.manifest import load
+
+    man = load(data)
+    tables = {}
+    for key in ("split", "tree_id", "camera_set", "material"):
+        counts = {}
+        for e in man["shards"]:
+            counts[e[key]] = counts.get(e[key], 0) + e["rows"]
+        tables[key] = dict(sorted(counts.items()))
+    t = man["totals"]
+    if as_json:
+        click.echo(json.dumps({"totals": t, **tables}, indent=1))
+        return
+    click.echo(f"{man['name']}: {t['frames']} frames in {t['shards']} shards, {t['trees']} trees,"
+               f" {t['bytes'] / 1e6:.1f} MB ({t['bytes'] / max(t['frames'], 1) / 1e3:.0f} kB per frame)")
+    for key, title in (("split", "split"), ("tree_id", "tree"), ("camera_set", "camera set"), ("material", "material")):
+        click.echo(f"by {title}:")
+        for k, v in tables[key].items():
+            extra = ""
+            if key == "split":
+                extra = f"  ({len(man['splits'].get(k, []))} trees, {t['by_split'][k]['bytes'] / 1e6:.1f} MB)"
+            click.echo(f"  {k:32s} {v:6d}{extra}")
+
+
+@group.command("preview")
+@click.argument("data")
+@click.option("--out", required=True, help="Directory for contact sheets and index.html.")
+@click.option("--per-shard", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Frames per shard to show.")
+def preview_cmd(data, out, per_shard) -> None:
+    """Contact sheets (RGB | depth | labels) and an index.html gallery."""
+    from orchardgen.dataset.gallery import write_gallery
+
+    n = write_gallery(data, out, per_shard)
+    click.echo(f"wrote {n} contact sheets and {Path(out) / 'index.html'}")
+
+
+@group.command("export")
+@click.argument("data")
+@click.option("--out", required=True, help="Directory for per-frame files.")
+@click.option("--split")
+@click.option("--tree")
+@click.option("--camera-set")
+def export_cmd(data, out, split, tree, camera_set) -> None:
+    """Per-frame files (RGB PNG, depth EXR, labels PNG, JSON) for tools that want files."""
+    from orchardgen import dataset, frames
+
+    ds = dataset.open(data)
+    n = 0
+    for f in ds.frames(split=split, tree=tree, camera_set=camera_set):
+        meta = dict(f["meta"])
+        frames.write(out, f["frame_id"], f["rgb"], f["depth"], f["labels"], meta)
+        n += 1
+    click.echo(f"exported {n} frames to {out}")

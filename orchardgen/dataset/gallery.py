@@ -1,0 +1,50 @@
+"""``dataset preview``: contact sheets of a few frames per shard and an index.html that shows them."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+from orchardgen import atomic
+from orchardgen.preview import write_contact_sheet
+
+
+def write_gallery(data_dir, out_dir, per_shard: int = 2) -> int:
+    from orchardgen import dataset
+
+    ds = dataset.open(data_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sections = []
+    n = 0
+    for entry in ds.shards:
+        items = []
+        for i, f in enumerate(ds.frames(split=entry["split"], tree=entry["tree_id"], camera_set=entry["camera_set"],
+                                        material=entry["material"])):
+            if i >= per_shard:
+                break
+            name = f"{f['frame_id']}.png"
+            write_contact_sheet(out / name, f["rgb"], f["depth"], f["labels"])
+            n += 1
+            d = f["depth"]
+            valid = d[d > 0]
+            rng = f"{valid.min():.2f}–{valid.max():.2f} m" if valid.size else "no surface"
+            items.append(f'<figure><img src="{html.escape(name)}" loading="lazy"><figcaption>{html.escape(f["frame_id"])}'
+                         f" · shot {f['shot']} view {html.escape(f['view'])} · depth {rng}"
+                         f"{' · box' if f['box_present'] else ''}</figcaption></figure>")
+        sections.append(f"<h2>{html.escape(entry['split'])} / {html.escape(entry['tree_id'])} /"
+                        f" {html.escape(entry['material'])} / {html.escape(entry['camera_set'])}"
+                        f" ({entry['rows']} frames)</h2>\n" + "\n".join(items))
+    t = ds.manifest["totals"]
+    page = f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>{html.escape(ds.manifest['name'])} preview</title>
+<style>body{{font-family:sans-serif;margin:1em;background:#fafafa}} img{{max-width:100%}}
+figure{{margin:0 0 1em 0}} figcaption{{font-size:0.85em;color:#333}}</style></head><body>
+<h1>{html.escape(ds.manifest['name'])}: {t['frames']} frames, {t['shards']} shards, {t['trees']} trees</h1>
+<p>Each sheet: RGB | planar depth (log colour scale, metres) | labels
+(trunk red, branch orange, spur green, box blue, ground brown, trellis grey, other trees purple).</p>
+{''.join(sections)}
+</body></html>
+"""
+    atomic.write_text(out / "index.html", page)
+    return n

@@ -1,0 +1,113 @@
+"""Reading a dataset: ``orchardgen.dataset.open(DATA)``.
+
+    ds = orchardgen.dataset.open("data/default")
+    for f in ds.frames(split="train", camera_set="box"):   # decoded, one row group in memory at a time
+        f["rgb"], f["depth"], f["labels"], f["K"], f["cam2world"], f["meta"]
+    f = ds.get("envy_s7_000.bark_brown.front.0003.c")
+    for group in ds.groups(split="val"):                    # stereo / multi-view groups, in view order
+        ...
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from orchardgen.dataset import manifest as manifests
+from orchardgen.dataset import shard as shards
+from orchardgen.errors import InputError
+
+BATCH_ROWS = 2
+
+
+class Dataset:
+    def __init__(self, data_dir):
+        self.root = Path(data_dir)
+        self.manifest = manifests.load(self.root)
+        self.shards = self.manifest["shards"]
+        self._index: dict[str, tuple[str, int]] | None = None
+
+    @property
+    def splits(self) -> dict[str, list[str]]:
+        return self.manifest["splits"]
+
+    @property
+    def trees(self) -> list[str]:
+        return sorted({s["tree_id"] for s in self.shards})
+
+    def __len__(self) -> int:
+        return self.manifest["totals"]["frames"]
+
+    def select(self, split=None, tree=None, camera_set=None, material=None) -> list[dict]:
+        """Manifest entries of the shards that match (None matches everything; lists allowed)."""
+        def ok(value, want):
+            return want is None or value == want or (isinstance(want, (list, tuple, set)) and value in want)
+
+        return [s for s in self.shards if ok(s["split"], split) and ok(s["tree_id"], tree)
+                and ok(s["camera_set"], camera_set) and ok(s["material"], material)]
+
+    def _iter_rows(self, entry: dict, columns=None) -> Iterator[dict]:
+        pf = pq.ParquetFile(str(self.root / entry["path"]), buffer_size=1 << 20, pre_buffer=False)
+        for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=columns):
+            yield from batch.to_pylist()
+
+    def frames(self, split=None, tree=None, camera_set=None, material=None, columns=None,
+               decode: bool = True) -> Iterator[dict]:
+        """Frames of the matching shards, in manifest order; memory bounded by a couple of rows."""
+        for entry in self.select(split, tree, camera_set, material):
+            for row in self._iter_rows(entry, columns):
+                yield shards.decode_row(row) if decode else row
+
+    def _build_index(self) -> dict[str, tuple[str, int]]:
+        idx = {}
+        for entry in self.shards:
+            table = pq.read_table(str(self.root / entry["path"]), columns=["frame_id"])
+            for i, fid in enumerate(table.column("frame_id").to_pylist()):
+                idx[fid] = (entry["path"], i)
+        return idx
+
+    def frame_ids(self, **filters) -> list[str]:
+        out = []
+        for entry in self.select(**filters):
+            table = pq.read_table(str(self.root / entry["path"]), columns=["frame_id"])
+            out += table.column("frame_id").to_pylist()
+        return out
+
+    def get(self, frame_id: str) -> dict:
+        """One decoded frame by id."""
+        if self._index is None:
+            self._index = self._build_index()
+        if frame_id not in self._index:
+            raise KeyError(frame_id)
+        path, i = self._index[frame_id]
+        pf = pq.ParquetFile(str(self.root / path))
+        rows_before = 0
+        for rg in range(pf.num_row_groups):
+            n = pf.metadata.row_group(rg).num_rows
+            if i < rows_before + n:
+                row = pf.read_row_group(rg).slice(i - rows_before, 1).to_pylist()[0]
+                return shards.decode_row(row)
+            rows_before += n
+        raise KeyError(frame_id)
+
+    def groups(self, split=None, tree=None, camera_set=None, material=None) -> Iterator[list[dict]]:
+        """Stereo / multi-view groups: lists of decoded frames sharing a group_id. A group never
+        crosses shards (a shard is one tree × material × camera set)."""
+        for entry in self.select(split, tree, camera_set, material):
+            current, members = None, []
+            for row in self._iter_rows(entry):
+                if row["group_id"] != current and members:
+                    yield members
+                    members = []
+                current = row["group_id"]
+                members.append(shards.decode_row(row))
+            if members:
+                yield members
+
+
+def open_dataset(data_dir) -> Dataset:
+    if not Path(data_dir).exists():
+        raise InputError(f"{data_dir}: no such dataset directory")
+    return Dataset(data_dir)
