@@ -21,10 +21,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[render,train,test]'
 	@touch $(STAMP)
 
+DATASET_RECIPE ?= datasets/default.toml
+
+# Render the default dataset (resumes if interrupted), validate it, summarise it, draw previews.
 dataset: setup
-	@echo "make dataset: the dataset stage (Blender render -> Parquet shards) is not built yet."
-	@echo "Available now: $(VENV)/bin/orchardgen trees --help"
-	@exit 1
+	$(VENV)/bin/orchardgen dataset build $(DATASET_RECIPE) --out $(DATA)
+	$(VENV)/bin/orchardgen dataset validate $(DATA)
+	$(VENV)/bin/orchardgen dataset info $(DATA)
+	$(VENV)/bin/orchardgen dataset preview $(DATA) --out $(DATA)/preview
+	@echo "previews: $(DATA)/preview/index.html"
 
 train: setup
 	@echo "make train: the training stage (Depth Anything V2 fine-tuning) is not built yet."
@@ -46,6 +51,7 @@ test-blender42: $(VENV42)/.installed
 bench: setup
 	$(PY) bench/mesh_speed.py
 	$(PY) bench/render_speed.py
+	$(PY) bench/reader_speed.py
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup

@@ -54,7 +54,7 @@ def decode_png(data: bytes, rgb: bool) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag)
     if img is None:
         raise ValueError("not a PNG image")
-    return img[:, :, ::-1].copy() if rgb else img
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
 
 
 def write_depth_exr(path, depth: np.ndarray) -> None:

@@ -154,3 +154,10 @@ def test_user_textures_render(tmp_path):
     ids = frames.list_ids(out)
     assert ids and all(".mybark." in i for i in ids)
     assert json.loads((out / f"{ids[0]}.json").read_text())["material"] == "mybark"
+
+
+def test_neighbours_and_trellis_are_labelled_apart_from_the_tree(renders):
+    seen = set()
+    for f in renders["a"].values():
+        seen |= set(np.unique(f["labels"]).tolist())
+    assert {1, 2, 3, 5, 6, 7} <= seen  # tree kinds, ground, posts/wires, the neighbouring tree

@@ -141,3 +141,17 @@ def test_wrong_schema(tmp_path):
     p.write_text('schema = "nope"\n' + MINIMAL)
     with pytest.raises(InputError, match="schema: expected 'orchardgen.scene/1'"):
         recipes.load(p)
+
+
+def test_tree_anchor_centre_puts_the_middle_of_the_row_extent_at_the_position():
+    from orchardgen.scene.job import tree_to_world
+    from orchardgen.trees import model
+
+    ufo = model.load(ROOT / "trees" / "ufo_s7_000.json")
+    rec = recipes.load(SCENES / "demo.toml")
+    assert rec.tree.anchor == "centre"
+    m = tree_to_world(rec, ufo)
+    pts = np.concatenate([ufo.start, ufo.end]) @ m[:3, :3].T + m[:3, 3]
+    assert abs((pts[:, 0].min() + pts[:, 0].max()) / 2) < 0.05
+    base = tree_to_world(recipes.load(SCENES / "default.toml"), ufo)
+    assert np.allclose(base[:3, 3], 0)  # trunk_base: the trunk base stays at the origin

@@ -19,7 +19,6 @@ from orchardgen.dataset import manifest as manifests
 from orchardgen.dataset import shard as shards
 from orchardgen.errors import InputError
 
-BATCH_ROWS = 2
 
 
 class Dataset:
@@ -49,9 +48,11 @@ class Dataset:
                 and ok(s["camera_set"], camera_set) and ok(s["material"], material)]
 
     def _iter_rows(self, entry: dict, columns=None) -> Iterator[dict]:
-        pf = pq.ParquetFile(str(self.root / entry["path"]), buffer_size=1 << 20, pre_buffer=False)
-        for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=columns):
-            yield from batch.to_pylist()
+        pf = pq.ParquetFile(str(self.root / entry["path"]), memory_map=True)
+        for rg in range(pf.num_row_groups):  # one row group (a few frames) in memory at a time
+            table = pf.read_row_group(rg, columns=columns, use_threads=False)
+            for batch in table.to_batches():
+                yield from shards.rows_of_batch(batch)
 
     def frames(self, split=None, tree=None, camera_set=None, material=None, columns=None,
                decode: bool = True) -> Iterator[dict]:

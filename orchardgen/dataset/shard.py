@@ -175,14 +175,31 @@ def verify_task(data_dir, task: dict, full: bool = True) -> str | None:
     return None
 
 
+BINARY_COLUMNS = ("rgb_png", "depth", "labels_png")
+
+
+def rows_of_batch(batch: pa.RecordBatch):
+    """Rows of a record batch as dicts; binary columns as zero-copy Arrow buffers (not Python bytes)."""
+    cols = dict(zip(batch.schema.names, batch.columns))
+    for i in range(batch.num_rows):
+        row = {}
+        for name, col in cols.items():
+            v = col[i]
+            if name in BINARY_COLUMNS:
+                row[name] = v.as_buffer() if v.is_valid else None
+            else:
+                row[name] = v.as_py()
+        yield row
+
+
 def decode_row(row: dict) -> dict:
-    """A shard row (dict of Python values) → frame with numpy arrays."""
+    """A shard row (dict of Python values; binary values as bytes or buffers) → frame with numpy arrays."""
     h, w = int(row["height"]), int(row["width"])
     out = {k: v for k, v in row.items() if k not in ("rgb_png", "depth", "labels_png", "meta_json")}
     if row.get("rgb_png") is not None:
         out["rgb"] = frames.decode_png(row["rgb_png"], rgb=True)
     if row.get("depth") is not None:
-        out["depth"] = np.frombuffer(row["depth"], dtype="<f4").reshape(h, w)
+        out["depth"] = np.frombuffer(row["depth"], dtype="<f4").reshape(h, w).copy()
     if row.get("labels_png") is not None:
         out["labels"] = frames.decode_png(row["labels_png"], rgb=False)
     for k, shape in (("K", (3, 3)), ("cam2world", (4, 4)), ("tree_to_world", (4, 4)), ("box_to_world", (4, 4))):

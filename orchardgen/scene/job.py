@@ -15,6 +15,7 @@ from orchardgen.errors import InputError
 from orchardgen.frames import CONVENTIONS, LABELS
 from orchardgen.scene.recipe import BARK_MATERIALS, CameraSet, SceneRecipe
 from orchardgen.scene.shots import expand, name_key
+from orchardgen.trees import model
 
 JOB_VERSION = 1
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
@@ -70,10 +71,17 @@ def _translate(p) -> np.ndarray:
     return m
 
 
-def tree_to_world(recipe: SceneRecipe) -> np.ndarray:
-    """Tree-local → world: lean ``tilt_deg`` towards +y (the trellis), turn ``yaw_deg``, then place."""
+def tree_to_world(recipe: SceneRecipe, tree, position=None, yaw_deg=None) -> np.ndarray:
+    """Tree-local → world: (with anchor ``centre``, shift the tree along the row so the middle of its
+    extent is at its origin), lean ``tilt_deg`` towards +y (the trellis), turn ``yaw_deg``, then place."""
     t = recipe.tree
-    return _translate(t.position) @ _rot_z(t.yaw_deg) @ _rot_x(-t.tilt_deg)
+    shift = np.zeros(3)
+    if t.anchor == "centre":
+        xs = np.concatenate([tree.start[:, 0], tree.end[:, 0]])
+        shift[0] = -(xs.min() + xs.max()) / 2.0
+    pos = t.position if position is None else position
+    yaw = t.yaw_deg if yaw_deg is None else yaw_deg
+    return _translate(pos) @ _rot_z(yaw) @ _rot_x(-t.tilt_deg) @ _translate(shift)
 
 
 def lighting(recipe: SceneRecipe, rng: np.random.Generator) -> dict:
@@ -149,7 +157,7 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
     scene_rng = np.random.default_rng(np.random.SeedSequence(
         seed, spawn_key=(name_key("scene"), name_key(tree.tree_id), name_key(material), name_key(cs.name))))
     light = lighting(recipe, scene_rng)
-    t2w = tree_to_world(recipe)
+    t2w = tree_to_world(recipe, tree)
 
     objects = [{"name": f"tree_{k}", "class_id": LABELS[k], "tree": str(Path(tree_path).resolve()), "kinds": [k],
                 "to_world": t2w.tolist(), "material": "bark"} for k in ("trunk", "branch", "spur")
@@ -161,8 +169,9 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
     for i, npath in enumerate(recipe.neighbours.trees):
         k = i // 2 + 1
         x = recipe.neighbours.spacing * k * (1 if i % 2 == 0 else -1)
-        yaw = float(scene_rng.uniform(0, 360)) if recipe.tree.yaw_deg == 0 else recipe.tree.yaw_deg
-        m = _translate([x, recipe.tree.position[1], recipe.tree.position[2]]) @ _rot_z(yaw) @ _rot_x(-recipe.tree.tilt_deg)
+        yaw = float(scene_rng.choice([0.0, 180.0]) + scene_rng.uniform(-10, 10))  # neighbours vary
+        m = tree_to_world(recipe, model.load(npath), position=[x, recipe.tree.position[1], recipe.tree.position[2]],
+                          yaw_deg=yaw)
         objects.append({"name": f"neighbour_{i}", "class_id": LABELS["other_trees"], "tree": npath,
                         "kinds": ["trunk", "branch", "spur"], "to_world": m.tolist(), "material": "bark"})
     objects += list(extra_objects or [])

@@ -67,6 +67,8 @@ class TreePlacement:
     yaw_deg: float = 0.0
     tilt_deg: float = 0.0
     material: str = "bark_brown"
+    anchor: str = "trunk_base"  # trunk_base | centre: what sits at `position` (centre: the middle of the
+    # tree's extent along the row, for trees like UFO whose trunk base is at one end)
 
 
 @dataclass(frozen=True)
@@ -243,6 +245,7 @@ def load(path) -> SceneRecipe:
         yaw_deg=tp.float("yaw_deg", 0.0, lo=-360, hi=360),
         tilt_deg=tp.float("tilt_deg", 0.0, lo=-45, hi=45),
         material=tp.str("material", "bark_brown", choices=BARK_MATERIALS),
+        anchor=tp.str("anchor", "trunk_base", choices=("trunk_base", "centre")),
     )
     nb = t.sub("neighbours")
     base = Path(path).parent
