@@ -56,11 +56,15 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import dataset, render, trees
+    from orchardgen.commands import calib, dataset, render, trees
 
     cli.add_command(trees.group)
     cli.add_command(render.render)
     cli.add_command(dataset.group)
+    cli.add_command(calib.predictions_group)
+    cli.add_command(calib.calibrate_group)
+    cli.add_command(calib.anchor_group)
+    cli.add_command(calib.eval_cmd)
 
 
 _register()

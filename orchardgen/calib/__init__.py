@@ -1,0 +1,1 @@
+"""The calibration study: streaming least squares, preprocessing sweep, box-anchor strategies (numpy only)."""

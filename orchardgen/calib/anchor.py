@@ -1,0 +1,200 @@
+"""Box-anchor calibration (paper §2.4): a box of known size at a known place in front of the camera as a
+metric reference, in four strategies, all fitted on train frames and scored in metres on validation
+trunk pixels:
+
+* ``fix_beta``: the line goes through the box's mean (x̄_B, ȳ_B); α is fitted on trunk pixels centred on
+  it, β = ȳ_B − α·x̄_B;
+* ``fix_alpha``: α = ȳ_B / x̄_B (mean box depth over mean box prediction), β = mean trunk residual ȳ_T − α·x̄_T;
+* ``per_shot_alpha``: one α per shot and one β shared by all shots (joint least squares on trunk pixels);
+* ``lambda_merge``: minimise Σ_trunk (αx+β−y)² + λ·Σ_box (αx+β−y)² for each λ.
+
+``base`` is the trunk-only fit. The box's depth comes from the ground truth (``gt``: box-labelled pixels)
+or, as a robot would have it, from its known geometry (``geometry``: the box's size and pose ray-cast
+through the frame's K and pose, no ground truth needed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from orchardgen.calib import data as cdata
+from orchardgen.calib.fit import FitSpec, _map, _SSE, entries_for, fit_values
+from orchardgen.calib.lsq import Accumulator
+from orchardgen.errors import InputError
+from orchardgen.predictions import PredictionSet
+
+PAPER_LAMBDAS = (0.0, 1e-5, 1e-4, 0.005, 0.05, 0.1, 0.25, 1.0, 2.0)
+
+
+def box_depth_map(K, cam2world, box_to_world, size, height: int, width: int) -> np.ndarray:
+    """Planar depth of the box's surface at every pixel centre (0 where the ray misses it), by ray–box
+    intersection in the box's own frame."""
+    K = np.asarray(K, float)
+    v, u = np.mgrid[0:height, 0:width]
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], axis=-1)
+    box_from_cam = np.linalg.inv(np.asarray(box_to_world, float)) @ np.asarray(cam2world, float)
+    R, t = box_from_cam[:3, :3], box_from_cam[:3, 3]
+    d = d_cam @ R.T  # ray directions in the box frame; the camera centre is at t
+    half = np.asarray(size, float) / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - t) / d
+        t2 = (half - t) / d
+    tmin = np.nanmax(np.minimum(t1, t2), axis=-1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
+    hit = (tmax >= tmin) & (tmax > 0)
+    # d_cam has z = 1, so the ray parameter at the entry point is the planar depth.
+    return np.where(hit, np.maximum(tmin, 0.0), 0.0).astype(np.float32)
+
+
+def _box_pixels(f: cdata.FramePair, source: str):
+    """(box mask, box depth) of a frame, or None when the frame has no box."""
+    if f.box_to_world is None:
+        return None
+    if source == "gt":
+        m = (f.labels == 4) & (f.gt > 0)
+        return m, f.gt
+    if not f.box_size:
+        raise InputError(f"frame {f.frame_id}: no box size in its metadata, cannot use --box-depth geometry")
+    depth = box_depth_map(f.K, f.cam2world, f.box_to_world, f.box_size, *f.gt.shape)
+    return depth > 0, depth
+
+
+def _pass1(args):
+    data_dir, pred_name, entry, spec, source, camera_sets = args
+    ps = PredictionSet(data_dir, pred_name)
+    trunk, box, shots = Accumulator(), Accumulator(), {}
+    frames = box_frames = 0
+    for f in cdata.iter_pairs(data_dir, ps, [entry], with_geometry=True):
+        if camera_sets and f.camera_set not in camera_sets:
+            continue
+        frames += 1
+        v = fit_values(f, spec, ps.kind)
+        if v is not None and v[2] >= spec.pre.min_gt_std:
+            a = Accumulator.of(v[0], v[1])
+            trunk.merge(a)
+            shots.setdefault(f.shot_key, Accumulator()).merge(a)
+        bp = _box_pixels(f, source)
+        if bp is not None:
+            m = bp[0] & np.isfinite(f.pred)
+            if m.any():
+                x, y = cdata.to_space(f.pred[m], bp[1][m], spec.space, ps.kind)
+                ok = np.isfinite(x) & np.isfinite(y)
+                box.merge(Accumulator.of(x[ok], y[ok]))
+                box_frames += 1
+    return trunk, box, shots, frames, box_frames
+
+
+def strategies(trunk: Accumulator, box: Accumulator, shots: dict, lambdas) -> dict:
+    """α, β of every strategy ({'per_shot_alpha': {'alpha': {shot: α}, 'beta': β}} for the per-shot one)."""
+    base = trunk.fit()
+    out = {"base": (base.alpha, base.beta)}
+    if box.w > 0:
+        bx, by = box.mx, box.my
+        sxx = trunk.cxx + trunk.w * (trunk.mx - bx) ** 2
+        sxy = trunk.cxy + trunk.w * (trunk.mx - bx) * (trunk.my - by)
+        a = sxy / sxx
+        out["fix_beta"] = (a, by - a * bx)
+        a = by / bx
+        out["fix_alpha"] = (a, trunk.my - a * trunk.mx)
+        for lam in lambdas:
+            f = trunk.copy().merge(box.scaled(lam)).fit()
+            out[f"lambda_{lam:g}"] = (f.alpha, f.beta)
+    # Per-shot α, one β: normal equations in raw sums rebuilt from each shot's centred statistics.
+    usable = {k: a for k, a in shots.items() if a.cxx > 0}
+    if usable:
+        Sxx = {k: a.cxx + a.w * a.mx ** 2 for k, a in usable.items()}
+        Sx = {k: a.w * a.mx for k, a in usable.items()}
+        Sxy = {k: a.cxy + a.w * a.mx * a.my for k, a in usable.items()}
+        num = sum(a.w * a.my for a in usable.values()) - sum(Sx[k] * Sxy[k] / Sxx[k] for k in usable)
+        den = sum(a.w for a in usable.values()) - sum(Sx[k] ** 2 / Sxx[k] for k in usable)
+        beta = num / den if den > 0 else base.beta
+        out["per_shot_alpha"] = {"alpha": {k: (Sxy[k] - beta * Sx[k]) / Sxx[k] for k in usable}, "beta": beta}
+    return out
+
+
+def _pass2(args):
+    data_dir, pred_name, entry, spec, strat, camera_sets = args
+    ps = PredictionSet(data_dir, pred_name)
+    out = {k: _SSE() for k in strat}
+    fallback = 0
+    for f in cdata.iter_pairs(data_dir, ps, [entry]):
+        if camera_sets and f.camera_set not in camera_sets:
+            continue
+        m = cdata.valid_pixels(f, spec.mask)
+        if not m.any():
+            continue
+        p, g = f.pred[m], f.gt[m].astype(np.float64)
+        for k, ab in strat.items():
+            if k == "per_shot_alpha":
+                a = ab["alpha"].get(f.shot_key)
+                if a is None:
+                    fallback += 1
+                    a = strat["base"][0]
+                ab = (a, ab["beta"])
+            out[k].add(cdata.calibrated_depth(p, *ab, spec.space, ps.kind), g)
+    return out, fallback
+
+
+def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", lambdas=PAPER_LAMBDAS,
+                 camera_sets=None, jobs: int = 1, val_split: str = "val") -> dict:
+    if source not in ("gt", "geometry"):
+        raise InputError(f"--box-depth: must be gt or geometry, got {source!r}")
+    train = entries_for(data_dir, {spec.train_split})
+    val = entries_for(data_dir, {val_split})
+    if camera_sets:
+        train = [e for e in train if e["camera_set"] in camera_sets]
+        val = [e for e in val if e["camera_set"] in camera_sets]
+    if not train or not val:
+        raise InputError(f"{data_dir}: the anchor sweep needs train and validation shards"
+                         + (f" in camera sets {', '.join(camera_sets)}" if camera_sets else ""))
+    p1 = _map(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs)
+    trunk = Accumulator.sum(p[0] for p in p1)
+    box = Accumulator.sum(p[1] for p in p1)
+    shots = {}
+    for p in p1:
+        for k, a in p[2].items():
+            shots.setdefault(k, Accumulator()).merge(a)
+    if trunk.w == 0 or trunk.cxx <= 0:
+        raise InputError(f"--pred {pred_name}: no train trunk pixels to fit")
+    if box.w == 0:
+        raise InputError(f"--pred {pred_name}: no train frame shows the box (use camera sets with box = true)")
+    strat = strategies(trunk, box, shots, lambdas)
+    p2 = _map(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs)
+    res = {k: _SSE() for k in strat}
+    fallback = 0
+    for part, fb in p2:
+        fallback += fb
+        for k, v in part.items():
+            res[k].merge(v)
+    lam = {k: res[k].rmse for k in strat if k.startswith("lambda_")}
+    best_lam = min(lam, key=lambda k: lam[k]) if lam else None
+    rows = {k: {"val_rmse": res[k].rmse, "val_pixels": res[k].n, "invalid_val_pixels": res[k].invalid,
+                **({"alpha": v[0], "beta": v[1]} if isinstance(v, tuple) else
+                   {"beta": v["beta"], "alpha_per_shot": v["alpha"]})} for k, v in strat.items()}
+    return {
+        "pred": pred_name, "space": spec.space, "mask": spec.mask, "config": spec.pre.to_dict(),
+        "box_depth": source, "lambdas": list(lambdas), "strategies": rows,
+        "best_lambda": None if best_lam is None else float(best_lam.split("_", 1)[1]),
+        "train": {"frames": sum(p[3] for p in p1), "box_frames": sum(p[4] for p in p1), "box_pixels": box.w,
+                  "trunk_pixels": trunk.w},
+        "per_shot_fallbacks": fallback,
+    }
+
+
+def table3(doc: dict) -> str:
+    s = doc["strategies"]
+
+    def f(k):
+        v = s.get(k, {}).get("val_rmse")
+        return "n/a" if v is None or math.isnan(v) else f"{v:.4f}"
+
+    best = f"lambda_{doc['best_lambda']:g}" if doc["best_lambda"] is not None else None
+    lines = [f"{'model':20s} {'base':>8s} {'fix β':>8s} {'fix α':>8s} {'shot α':>8s} {'λ-merge':>8s}",
+             f"{doc['pred']:20s} {f('base'):>8s} {f('fix_beta'):>8s} {f('fix_alpha'):>8s} {f('per_shot_alpha'):>8s}"
+             f" {f(best) if best else 'n/a':>8s}",
+             f"RMSE in metres on validation {doc['mask']} pixels; box depth from {doc['box_depth']};"
+             f" best λ = {doc['best_lambda']}",
+             "λ sweep: " + ", ".join(f"{k.split('_', 1)[1]}: {f(k)}" for k in s if k.startswith("lambda_"))]
+    return "\n".join(lines) + "\n"

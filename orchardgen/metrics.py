@@ -1,0 +1,109 @@
+"""Depth metrics, streamed: pixel-pooled sums and per-image means, mergeable across frames and shards.
+
+For valid pixels (mask, GT > 0, finite positive prediction, optional depth range) with ``g`` = GT and
+``p`` = prediction in metres:
+
+* ``abs_rel`` mean |p−g|/g, ``sq_rel`` mean (p−g)²/g, ``rmse`` √mean (p−g)², ``rmse_log`` √mean (ln p − ln g)²,
+  ``log10`` mean |log10 p − log10 g|;
+* ``silog`` √(mean d² − 0.5·(mean d)²) with d = ln g − ln p (λ = 0.5, the training loss), and ``silog100``
+  100·√(mean d² − (mean d)²) (λ = 1, ×100, the KITTI benchmark's variant);
+* ``delta1..3``: share of pixels with max(p/g, g/p) < 1.25, 1.25², 1.25³;
+* ``r2``: 1 − Σ(g−p)² / Σ(g−ḡ)².
+
+``pooled`` computes them over all pixels at once; ``per_image`` is the mean of each image's value.
+``median_scaled`` is a diagnostic: each image's prediction multiplied by median(g)/median(p) first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from orchardgen.calib.lsq import Accumulator
+
+NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "silog", "silog100", "delta1", "delta2", "delta3", "r2")
+_SUMS = ("n", "abs_rel", "sq_rel", "sq", "sq_log", "log10", "d", "d2", "delta1", "delta2", "delta3")
+
+
+def pixel_sums(pred: np.ndarray, gt: np.ndarray) -> dict:
+    p = pred.astype(np.float64)
+    g = gt.astype(np.float64)
+    diff = p - g
+    lp, lg = np.log(p), np.log(g)
+    d = lg - lp
+    ratio = np.maximum(p / g, g / p)
+    return {
+        "n": float(p.size), "abs_rel": float(np.sum(np.abs(diff) / g)), "sq_rel": float(np.sum(diff * diff / g)),
+        "sq": float(diff @ diff), "sq_log": float(d @ d), "log10": float(np.sum(np.abs(d)) / math.log(10)),
+        "d": float(d.sum()), "d2": float(d @ d), "delta1": float(np.count_nonzero(ratio < 1.25)),
+        "delta2": float(np.count_nonzero(ratio < 1.25 ** 2)), "delta3": float(np.count_nonzero(ratio < 1.25 ** 3)),
+    }
+
+
+def from_sums(s: dict, gt_stats: Accumulator) -> dict:
+    n = s["n"]
+    if n <= 0:
+        return {k: float("nan") for k in NAMES}
+    md, md2 = s["d"] / n, s["d2"] / n
+    sst = gt_stats.cyy
+    return {
+        "abs_rel": s["abs_rel"] / n, "sq_rel": s["sq_rel"] / n, "rmse": math.sqrt(s["sq"] / n),
+        "rmse_log": math.sqrt(s["sq_log"] / n), "log10": s["log10"] / n,
+        "silog": math.sqrt(max(md2 - 0.5 * md * md, 0.0)), "silog100": 100 * math.sqrt(max(md2 - md * md, 0.0)),
+        "delta1": s["delta1"] / n, "delta2": s["delta2"] / n, "delta3": s["delta3"] / n,
+        "r2": 1.0 - s["sq"] / sst if sst > 0 else float("nan"),
+    }
+
+
+def image_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
+    return from_sums(pixel_sums(pred, gt), Accumulator.of(gt, gt))
+
+
+class MetricAccumulator:
+    """Feed (pred, gt) pixel arrays frame by frame; merge; read pooled, per-image and median-scaled."""
+
+    def __init__(self):
+        self.sums = {k: 0.0 for k in _SUMS}
+        self.gt = Accumulator()
+        self.fit = Accumulator()  # gt against pred, for the fitted line in plots
+        self.images: list[dict] = []
+        self.scaled_sums = {k: 0.0 for k in _SUMS}
+        self.scaled_gt = Accumulator()
+        self.invalid = 0
+
+    def add_frame(self, pred: np.ndarray, gt: np.ndarray, frame_id: str = "", invalid: int = 0) -> None:
+        self.invalid += int(invalid)
+        if pred.size == 0:
+            return
+        s = pixel_sums(pred, gt)
+        for k in _SUMS:
+            self.sums[k] += s[k]
+        g = Accumulator.of(gt, gt)
+        self.gt.merge(g)
+        self.fit.merge(Accumulator.of(pred, gt))
+        m = from_sums(s, g)
+        m["frame_id"], m["pixels"] = frame_id, int(pred.size)
+        self.images.append(m)
+        scale = float(np.median(gt) / np.median(pred))
+        ss = pixel_sums(pred * scale, gt)
+        for k in _SUMS:
+            self.scaled_sums[k] += ss[k]
+        self.scaled_gt.merge(g)
+
+    def merge(self, other: "MetricAccumulator") -> "MetricAccumulator":
+        for k in _SUMS:
+            self.sums[k] += other.sums[k]
+            self.scaled_sums[k] += other.scaled_sums[k]
+        self.gt.merge(other.gt)
+        self.fit.merge(other.fit)
+        self.scaled_gt.merge(other.scaled_gt)
+        self.images += other.images
+        self.invalid += other.invalid
+        return self
+
+    def result(self) -> dict:
+        per_image = {k: float(np.mean([m[k] for m in self.images])) if self.images else float("nan") for k in NAMES}
+        return {"pooled": from_sums(self.sums, self.gt), "per_image": per_image,
+                "median_scaled": {"pooled": from_sums(self.scaled_sums, self.scaled_gt)},
+                "pixels": int(self.sums["n"]), "frames": len(self.images), "invalid_pixels": self.invalid}
