@@ -61,3 +61,12 @@ def render_jobs(out_dir, recipe_path, *, seed=0, gt_only=True, sets=None, edit=N
         merged["box"] = next(j["box"] for j in built if j.get("box"))
     run_job(merged, Path(out_dir) / ".job.json")
     return Path(out_dir)
+
+
+@pytest.fixture(scope="session")
+def ref(tmp_path_factory):
+    """The tiny test dataset (tests/data/tiny_dataset.toml), built once per session through the CLI."""
+    out = tmp_path_factory.mktemp("ref") / "data"
+    res = run_process("dataset", "build", DATA / "tiny_dataset.toml", "--out", out)
+    assert res.returncode == 0, res.stderr
+    return out

@@ -27,11 +27,6 @@ def build(out, *extra, check=True):
     return res
 
 
-@pytest.fixture(scope="session")
-def ref(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ref") / "data"
-    build(out)
-    return out
 
 
 def _frames(data):

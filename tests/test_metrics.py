@@ -1,0 +1,47 @@
+"""Every depth metric against a hand-computed example."""
+
+import math
+
+import numpy as np
+import pytest
+
+from orchardgen import metrics
+
+GT = np.array([1.0, 2.0, 4.0, 5.0])
+PRED = np.array([1.1, 1.6, 4.0, 6.5])
+
+
+def test_metrics_by_hand():
+    m = metrics.image_metrics(PRED, GT)
+    diff = [0.1, -0.4, 0.0, 1.5]
+    assert m["abs_rel"] == pytest.approx((0.1 / 1 + 0.4 / 2 + 0 + 1.5 / 5) / 4)
+    assert m["sq_rel"] == pytest.approx((0.01 / 1 + 0.16 / 2 + 0 + 2.25 / 5) / 4)
+    assert m["rmse"] == pytest.approx(math.sqrt(sum(d * d for d in diff) / 4))
+    logd = [math.log(g) - math.log(p) for g, p in zip(GT, PRED)]
+    assert m["rmse_log"] == pytest.approx(math.sqrt(sum(d * d for d in logd) / 4))
+    assert m["log10"] == pytest.approx(sum(abs(math.log10(p) - math.log10(g)) for g, p in zip(GT, PRED)) / 4)
+    md, md2 = sum(logd) / 4, sum(d * d for d in logd) / 4
+    assert m["silog"] == pytest.approx(math.sqrt(md2 - 0.5 * md * md))
+    assert m["silog100"] == pytest.approx(100 * math.sqrt(md2 - md * md))
+    ratios = [max(p / g, g / p) for g, p in zip(GT, PRED)]  # 1.1, 1.25, 1.0, 1.3
+    assert m["delta1"] == pytest.approx(2 / 4)  # 1.25 itself is not < 1.25
+    assert m["delta2"] == pytest.approx(4 / 4) and m["delta3"] == 1.0
+    assert ratios[1] == pytest.approx(1.25)
+    sst = sum((g - GT.mean()) ** 2 for g in GT)
+    assert m["r2"] == pytest.approx(1 - sum(d * d for d in diff) / sst)
+
+
+def test_pooled_per_image_and_median_scaled():
+    acc = metrics.MetricAccumulator()
+    acc.add_frame(PRED[:2], GT[:2], "a")
+    acc.add_frame(PRED[2:], GT[2:], "b")
+    r = acc.result()
+    assert r["pooled"]["rmse"] == pytest.approx(metrics.image_metrics(PRED, GT)["rmse"])
+    per = [metrics.image_metrics(PRED[:2], GT[:2])["rmse"], metrics.image_metrics(PRED[2:], GT[2:])["rmse"]]
+    assert r["per_image"]["rmse"] == pytest.approx(np.mean(per))
+    # Median scaling: a prediction off by a constant factor scores perfectly.
+    acc = metrics.MetricAccumulator()
+    acc.add_frame(GT * 3.0, GT)
+    assert acc.result()["median_scaled"]["pooled"]["rmse"] == pytest.approx(0.0, abs=1e-12)
+    assert acc.result()["pooled"]["rmse"] > 1
+    assert r["frames"] == 2 and r["pixels"] == 4
