@@ -52,6 +52,7 @@ bench: setup
 	$(PY) bench/mesh_speed.py
 	$(PY) bench/render_speed.py
 	$(PY) bench/reader_speed.py
+	$(PY) bench/calib_speed.py
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup

@@ -5,8 +5,8 @@ Every frame is read and decoded once. Train frames: for each erosion radius the 
 once, the winsorisation percentiles are computed in one call, and the statistics of every (erosion,
 winsorisation, space) combination are kept *per frame* (a few hundred floats), with the frame's GT std
 per erosion; the min-GT-std filter and the fits are then applied to those per-frame statistics with the
-exact two-level merge. Validation frames: every configuration's fit is scored in metres on the plain
-valid pixels in one vectorised evaluation per frame.
+exact two-level merge. Validation frames: every distinct fitted line is scored in metres on the plain
+valid pixels, exactly from moments where that is exact, otherwise in one vectorised evaluation per frame.
 """
 
 from __future__ import annotations
@@ -105,32 +105,57 @@ def _train_pass(args):
 
 
 def _val_pass(args):
+    """Score every (α, β, space) in metres on one shard's validation frames (plain valid pixels).
+
+    Depth-space lines whose calibrated depth is positive over the frame's whole prediction range are
+    scored exactly from the frame's moments (Σ(αx+β−g)² needs no pixels); the rest, and every
+    inverse-space line, are scored pixel by pixel, all lines of a frame in one vectorised evaluation."""
+    from orchardgen.calib.lsq import Accumulator
+
     data_dir, pred_name, entry, mask, alphas, betas, spaces, uncal = args
     ps = PredictionSet(data_dir, pred_name)
     C = len(alphas)
     sse, n, invalid = np.zeros(C), np.zeros(C), np.zeros(C)
     unc = [0.0, 0]
     frames = 0
+    depth_idx = np.flatnonzero(spaces == "depth")
+    inv_idx = np.flatnonzero(spaces == "inverse")
     for f in cdata.iter_pairs(data_dir, ps, [entry]):
         m = cdata.valid_pixels(f, mask)
         if not m.any():
             continue
         frames += 1
         p, g = f.pred[m], f.gt[m].astype(np.float64)
-        for space in cdata.SPACES:
-            idx = np.flatnonzero(spaces == space)
+        per_pixel = [inv_idx]
+        if depth_idx.size:
+            x, _ = cdata.to_space(p, g, "depth", ps.kind)
+            fin = np.isfinite(x)
+            xmin, xmax = (x[fin].min(), x[fin].max()) if fin.any() else (0.0, 0.0)
+            a, b = alphas[depth_idx], betas[depth_idx]
+            exact = (a * xmin + b > 0) & (a * xmax + b > 0) & fin.all()
+            if exact.any():
+                acc = Accumulator.of(x, g)
+                r = acc.my - a * acc.mx - b
+                e2 = np.maximum(acc.cyy - 2 * a * acc.cxy + a * a * acc.cxx + acc.w * r * r, 0.0)
+                k = depth_idx[exact]
+                sse[k] += e2[exact]
+                n[k] += acc.w
+            per_pixel.append(depth_idx[~exact])
+        for space, idx in zip(("inverse", "depth"), per_pixel):
             if idx.size == 0:
                 continue
             x, _ = cdata.to_space(p, g, space, ps.kind)
             for chunk in np.array_split(idx, max(1, idx.size // 48)):
                 v = alphas[chunk, None] * x[None, :] + betas[chunk, None]
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    d = v if space == "depth" else 1.0 / v
+                    d = v if space == "depth" else np.reciprocal(v, out=v)
                 ok = np.isfinite(d) & (d > 0)
-                e = np.where(ok, d - g[None, :], 0.0)
-                sse[chunk] += np.einsum("ij,ij->i", e, e)
-                n[chunk] += ok.sum(axis=1)
-                invalid[chunk] += (~ok).sum(axis=1)
+                d -= g[None, :]
+                d[~ok] = 0.0
+                sse[chunk] += np.einsum("ij,ij->i", d, d)
+                cnt = ok.sum(axis=1)
+                n[chunk] += cnt
+                invalid[chunk] += g.size - cnt
         if uncal:
             q = p.astype(np.float64)
             ok = np.isfinite(q) & (q > 0)
@@ -168,14 +193,25 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
                                  "erosion": grid.erosion[ei], "min_gt_std": t, "space": grid.spaces[si],
                                  "alpha": a, "beta": my - a * mx if ok else math.nan, "fit_pixels": int(w_),
                                  "fit_frames": int(frames_kept[ei])})
-    alphas = np.array([r["alpha"] for r in rows])
-    betas = np.array([r["beta"] for r in rows])
-    spaces = np.array([r["space"] for r in rows])
+    # Configurations that end in the same line (common: a GT-std threshold that leaves out no frame) are
+    # scored once.
+    lines = {}
+    for r in rows:
+        if math.isfinite(r["alpha"]):
+            lines.setdefault((r["alpha"], r["beta"], r["space"]), len(lines))
+    keys = list(lines)
+    alphas = np.array([k[0] for k in keys])
+    betas = np.array([k[1] for k in keys])
+    spaces = np.array([k[2] for k in keys])
     vparts = _map(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric")
                               for e in val], jobs)
-    sse = sum(p[0] for p in vparts)
-    n = sum(p[1] for p in vparts)
-    inv = sum(p[2] for p in vparts)
+    usse = sum(p[0] for p in vparts)
+    un = sum(p[1] for p in vparts)
+    uinv = sum(p[2] for p in vparts)
+    idx = [lines.get((r["alpha"], r["beta"], r["space"])) for r in rows]
+    sse = [usse[i] if i is not None else 0.0 for i in idx]
+    n = [un[i] if i is not None else 0 for i in idx]
+    inv = [uinv[i] if i is not None else 0 for i in idx]
     for r, s_, n_, i_ in zip(rows, sse, n, inv):
         r["val_rmse"] = math.sqrt(s_ / n_) if n_ > 0 and math.isfinite(r["alpha"]) else math.nan
         r["val_pixels"], r["invalid_val_pixels"] = int(n_), int(i_)

@@ -1,0 +1,178 @@
+"""Calibration speed and memory.
+
+1. Frames per second per core (decode included) for one ``calibrate fit`` and for the full 360-configuration
+   ``calibrate sweep`` on a dataset of real 1920x1080 renders (a few frames rendered, repeated as rows)
+   with synthetic predictions; the sweep must cost at most 2x one fit.
+2. Peak memory while streaming 2,400 synthetic 1920x1080 frames generated on the fly through the
+   per-frame statistics (must stay flat and under 500 MB), against np.linalg.lstsq on the pixels of a
+   subset small enough to fit comfortably (under 4 GB).
+
+    .venv/bin/python bench/calib_speed.py [--rows 24] [--stream-frames 2400] [--lstsq-frames 150]
+"""
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+H, W = 1080, 1920
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (VmHWM: unlike ru_maxrss it is not inherited across exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def synthetic_frame(i: int):
+    """GT depth, a trunk mask of ~60k pixels, and a prediction with noise, for frame i."""
+    rng = np.random.default_rng(i)
+    gt = np.zeros((H, W), np.float32)
+    x0 = 800 + (i % 7) * 20
+    cols = slice(x0, x0 + 56)
+    depth = 2.0 + 0.5 * rng.random() + np.linspace(0, 0.3, H, dtype=np.float32)[:, None]
+    gt[:, cols] = depth
+    mask = np.zeros((H, W), bool)
+    mask[:, cols] = True
+    pred = (gt - 0.1) / 1.5 + rng.normal(0, 0.01, (H, W)).astype(np.float32)
+    return gt, mask, pred
+
+
+def stream(n_frames: int) -> dict:
+    from orchardgen.calib.lsq import Accumulator
+
+    acc = Accumulator()
+    rss = []
+    t0 = time.perf_counter()
+    for i in range(n_frames):
+        gt, mask, pred = synthetic_frame(i)
+        m = mask & (gt > 0) & np.isfinite(pred)
+        acc.add(pred[m], gt[m])
+        if i % max(1, n_frames // 8) == 0:
+            rss.append(peak_rss_mb())
+    f = acc.fit()
+    return {"frames": n_frames, "seconds": time.perf_counter() - t0, "alpha": f.alpha, "beta": f.beta,
+            "pixels": acc.w, "max_rss_mb_over_time": rss,
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def lstsq(n_frames: int) -> dict:
+    xs, ys = [], []
+    t0 = time.perf_counter()
+    for i in range(n_frames):
+        gt, mask, pred = synthetic_frame(i)
+        m = mask & (gt > 0)
+        xs.append(pred[m].astype(np.float64))
+        ys.append(gt[m].astype(np.float64))
+    x = np.concatenate(xs)
+    y = np.concatenate(ys)
+    del xs, ys
+    A = np.stack([x, np.ones_like(x)], axis=1)
+    a, b = np.linalg.lstsq(A, y, rcond=None)[0]
+    return {"frames": n_frames, "seconds": time.perf_counter() - t0, "alpha": float(a), "beta": float(b),
+            "pixels": int(x.size), "peak_rss_mb": peak_rss_mb()}
+
+
+def child(mode: str, n: int) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", mode, str(n)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def make_dataset(tmp: Path, rows: int) -> Path:
+    """A two-tree (train, val) dataset of real 1080p renders, and predictions with a known calibration."""
+    from orchardgen import atomic
+    from orchardgen.dataset import manifest, shard as shards
+    from orchardgen.predictions import Writer
+    from orchardgen.scene import job as jobs
+    from orchardgen.scene import recipe as recipes
+    from orchardgen.scene.run import run_job
+    from orchardgen.trees import model
+
+    rec = recipes.load(ROOT / "blender_scenes" / "paper.toml")
+    tree_path = ROOT / "trees" / "envy_s7_000.json"
+    job = jobs.build(rec, model.load(tree_path), tree_path, rec.camera_sets["arc"], out_dir=tmp / "frames", seed=0,
+                     samples=1, gt_only=True)
+    job["frames"] = job["frames"][:3]
+    run_job(job, tmp / ".job.json")
+    ids = [f["frame_id"] for f in job["frames"]]
+    data = tmp / "data"
+    entries = []
+    for split, tree in (("train", "benchtree_a"), ("val", "benchtree_b")):
+        base = [shards.frame_row(tmp / "frames", fid, split) for fid in ids]
+        rs = []
+        for i in range(rows if split == "train" else max(2, rows // 4)):
+            r = dict(base[i % len(base)])
+            r.update(frame_id=f"{tree}.f{i:04d}", tree_id=tree, shot=i % len(base))
+            rs.append(r)
+        task_id = f"{tree}.bark.arc"
+        path = data / "shards" / split / tree / f"{task_id}.parquet"
+        shards.write(path, iter(rs), len(rs), {"task": {"task_id": task_id}})
+        entries.append({"path": str(path.relative_to(data)), "task_id": task_id, "tree_id": tree, "split": split,
+                        "material": "bark", "camera_set": "arc", "rows": len(rs), "bytes": path.stat().st_size,
+                        "sha256": shards.sha256_file(path), "_rows": rs})
+    man = {"schema": manifest.MANIFEST_SCHEMA, "name": "bench", "splits": {"train": ["benchtree_a"], "val": ["benchtree_b"]},
+           "shards": [{k: v for k, v in e.items() if k != "_rows"} for e in entries],
+           "totals": {"frames": sum(e["rows"] for e in entries)}}
+    atomic.write_text(data / "dataset.json", json.dumps(man))
+    w = Writer(data, "bench", "metric", {"bench": True})
+    rng = np.random.default_rng(0)
+    for e in entries:
+        def gen(e=e):
+            for r in e["_rows"]:
+                g = np.frombuffer(r["depth"], "<f4").reshape(r["height"], r["width"])
+                yield r["frame_id"], ((g - 0.1) / 1.5 + rng.normal(0, 0.01, g.shape)).astype(np.float32)
+        w.write_task(e["task_id"], gen())
+    w.finish([], [])
+    return data
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rows", type=int, default=24)
+    ap.add_argument("--stream-frames", type=int, default=2400)
+    ap.add_argument("--lstsq-frames", type=int, default=150)
+    ap.add_argument("--child", nargs=2)
+    args = ap.parse_args()
+    if args.child:
+        mode, n = args.child
+        print(json.dumps((stream if mode == "stream" else lstsq)(int(n))))
+        return
+    from orchardgen.calib import fit as cfit, sweep as sw
+
+    with tempfile.TemporaryDirectory() as tmpd:
+        data = make_dataset(Path(tmpd), args.rows)
+        frames = json.loads((data / "dataset.json").read_text())["totals"]["frames"]
+        for mask in ("trunk", "tree"):
+            t0 = time.perf_counter()
+            cfit.fit(data, "bench", cfit.FitSpec(mask=mask))
+            t_fit = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            res = sw.sweep(data, "bench", mask)
+            t_sweep = time.perf_counter() - t0
+            print(f"{frames} frames of 1920x1080, {mask} mask, one process:")
+            print(f"  calibrate fit   {t_fit:6.2f} s  {frames / t_fit:6.1f} frames/s per core (two passes, decode included)")
+            print(f"  calibrate sweep {t_sweep:6.2f} s  {frames / t_sweep:6.1f} frames/s per core,"
+                  f" {len(res['rows'])} configurations = {t_sweep / t_fit:.2f}x one fit (target <= 2x)")
+    s = child("stream", args.stream_frames)
+    s_small = child("stream", args.lstsq_frames)
+    ls = child("lstsq", args.lstsq_frames)
+    print(f"streaming {s['frames']} synthetic 1920x1080 frames ({s['pixels']:.3g} trunk pixels): peak RSS"
+          f" {s['peak_rss_mb']:.0f} MB (over time: {', '.join(f'{v:.0f}' for v in s['max_rss_mb_over_time'])} MB),"
+          f" {s['frames'] / s['seconds']:.1f} frames/s; alpha {s['alpha']:.5f} beta {s['beta']:.5f}")
+    print(f"on {ls['frames']} frames ({ls['pixels']:.3g} pixels): streaming peak RSS {s_small['peak_rss_mb']:.0f} MB, "
+          f"np.linalg.lstsq peak RSS {ls['peak_rss_mb']:.0f} MB"
+          f" ({ls['peak_rss_mb'] / ls['frames'] * 24000 / 1024:.0f} GB extrapolated to 24,000 frames);"
+          f" alpha {ls['alpha']:.5f} vs {s_small['alpha']:.5f}")
+
+
+if __name__ == "__main__":
+    main()
