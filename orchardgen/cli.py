@@ -56,7 +56,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import calib, dataset, render, trees
+    from orchardgen.commands import calib, dataset, infer, render, trees
 
     cli.add_command(trees.group)
     cli.add_command(render.render)
@@ -65,6 +65,8 @@ def _register() -> None:
     cli.add_command(calib.calibrate_group)
     cli.add_command(calib.anchor_group)
     cli.add_command(calib.eval_cmd)
+    cli.add_command(infer.tile_cmd)
+    cli.add_command(infer.predict_cmd)
 
 
 _register()

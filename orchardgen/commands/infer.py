@@ -1,0 +1,105 @@
+"""``orchardgen tile`` and ``orchardgen predict``: run a depth predictor over a dataset into a prediction set."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import click
+
+from orchardgen.errors import InputError
+
+log = logging.getLogger("orchardgen.infer")
+
+
+def _load(predictor, weights, run, device, input_size):
+    from orchardgen import predictor as predictors
+
+    given = [x for x in (predictor, weights, run) if x]
+    if len(given) != 1:
+        raise InputError("give exactly one of --predictor, --weights, --run")
+    p = predictors.load(given[0], device=device)
+    if input_size is not None:
+        if not hasattr(p, "input_size"):
+            raise InputError(f"--input-size: predictor {given[0]!r} has no input size")
+        p.input_size = input_size
+    return p
+
+
+def _source(p, extra: dict) -> dict:
+    info = dict(getattr(p, "info", {}) or {})
+    return {"predictor": p.name, "model": info, "pretrained": info.get("pretrained"), **extra}
+
+
+def _run(data, name, p, split, per_frame, extra: dict) -> dict:
+    from orchardgen import dataset
+    from orchardgen.predictions import Writer
+
+    ds = dataset.open(data)
+    entries = ds.select(split=split)
+    if not entries:
+        raise InputError(f"--split: no shards in split {split!r}")
+    w = Writer(data, name, p.kind, _source(p, extra))
+    t0 = time.perf_counter()
+    n = 0
+    total = sum(e["rows"] for e in entries)
+    for e in entries:
+        def rows(e=e):
+            nonlocal n
+            for f in ds.frames(split=e["split"], tree=e["tree_id"], camera_set=e["camera_set"], material=e["material"],
+                               columns=["frame_id", "width", "height", "rgb_png"]):
+                yield f["frame_id"], per_frame(f["rgb"])
+                n += 1
+                if n % 10 == 0 or n == total:
+                    log.info(f"{n}/{total} frames, {(time.perf_counter() - t0) / n:.2f} s per frame")
+        w.write_task(e["task_id"], rows())
+    return w.finish([], [], {"seconds_per_frame": (time.perf_counter() - t0) / max(n, 1), "predictor_calls": p.calls})
+
+
+@click.command("tile")
+@click.argument("data")
+@click.option("--predictor", help="Built-in predictor, da2-tiny, or a path to model weights / a training run.")
+@click.option("--weights", help="A Depth Anything V2 model directory.")
+@click.option("--run", help="A training run directory (its best checkpoint).")
+@click.option("--name", required=True, help="Name of the new prediction set.")
+@click.option("--grids", default="4,8", show_default=True, help="Tile grids, coarse to fine.")
+@click.option("--overlap", type=float, default=0.5, show_default=True)
+@click.option("--batch", type=click.IntRange(min=1), default=16, show_default=True, help="Tiles per model call.")
+@click.option("--match", type=click.Choice(["mean_std", "mean", "none"]), default="mean_std", show_default=True,
+              help="Match each tile to the base map (mean only keeps a metric model's scale).")
+@click.option("--input-size", type=click.IntRange(min=14), help="Model input size (DA2: 518).")
+@click.option("--split", help="Only this split (default: every frame).")
+@click.option("--device", default="cpu", show_default=True)
+def tile_cmd(data, predictor, weights, run, name, grids, overlap, batch, match, input_size, split, device) -> None:
+    """Tiled high-resolution inference (base + tile grids + edge-mask blend), tiles batched."""
+    from orchardgen import tiling
+
+    try:
+        g = tuple(int(v) for v in grids.split(",") if v.strip())
+    except ValueError:
+        raise InputError(f"--grids: must be comma-separated integers like 4,8, got {grids!r}") from None
+    opt = tiling.TileOptions(grids=g, overlap=overlap, batch=batch, match=match)
+    opt.check()
+    p = _load(predictor, weights, run, device, input_size)
+    doc = _run(data, name, p, split, lambda rgb: tiling.tiled_predict(rgb, p, opt)["final"],
+               {"tiling": {"grids": list(g), "overlap": overlap, "batch": batch, "match": match}})
+    click.echo(f"wrote prediction set {name}: {doc['frames']} frames, {doc['predictor_calls']} model calls"
+               f" ({doc['predictor_calls'] / max(doc['frames'], 1):.0f} per frame),"
+               f" {doc['seconds_per_frame']:.2f} s per frame")
+
+
+@click.command("predict")
+@click.option("--data", required=True, help="Dataset directory.")
+@click.option("--predictor", help="Built-in predictor, da2-tiny, or a path to model weights / a training run.")
+@click.option("--weights", help="A Depth Anything V2 model directory.")
+@click.option("--run", help="A training run directory (its best checkpoint).")
+@click.option("--name", required=True, help="Name of the new prediction set.")
+@click.option("--input-size", type=click.IntRange(min=14), help="Model input size (DA2: 518).")
+@click.option("--split", help="Only this split (default: every frame).")
+@click.option("--device", default="cpu", show_default=True)
+def predict_cmd(data, predictor, weights, run, name, input_size, split, device) -> None:
+    """Whole-frame inference of a depth model into a prediction set (for calibrate and eval)."""
+    p = _load(predictor, weights, run, device, input_size)
+    doc = _run(data, name, p, split, lambda rgb: p.predict(rgb[None])[0], {})
+    click.echo(f"wrote prediction set {name}: {doc['frames']} frames ({p.kind}),"
+               f" {doc['seconds_per_frame']:.2f} s per frame")

@@ -1,0 +1,160 @@
+"""Tiled high-resolution inference (after TilingZoeDepth), with tiles batched through the predictor.
+
+For an image of H×W and a grid g there are ``ceil((g − 1)/(1 − overlap)) + 1`` tiles per axis (2g − 1 at
+50 % overlap: 49 tiles for g = 4, 225 for g = 8) of about H/g × W/g, evenly spread, the first and last
+flush with the borders (:func:`positions`). Per grid:
+
+1. every tile is predicted (``batch`` tiles per call) and matched to the base map (the whole frame
+   predicted once) over its footprint: ``mean_std`` maps the tile's mean and std onto the base's (in the
+   predictor's own space); ``mean`` only shifts it, keeping its scale (for metric predictors);
+   ``none`` leaves it;
+2. tiles are blended with separable raised-cosine windows: along each axis a tile ramps up (sin²) over
+   its overlap with the previous tile and down (cos²) over its overlap with the next, is flat in between,
+   and its outer half is flat where it meets the image border. The ramps of neighbouring tiles cover the
+   same pixels, so the windows sum to one everywhere (the sum is divided out anyway).
+
+An edge mask from the RGB (grey, Gaussian blur σ 20, absolute difference, normalised by its maximum,
+blur σ 40, ×5, clipped to [0, 0.999]) combines the finest grid ``fine``, the mean of the other grids
+``medium`` and the base: ``mask·fine + (1 − mask)·(medium + base)/2``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from orchardgen.errors import InputError
+from orchardgen.predictor import Predictor, predict_batched
+
+MATCHES = ("mean_std", "mean", "none")
+
+
+@dataclass(frozen=True)
+class TileOptions:
+    grids: tuple[int, ...] = (4, 8)
+    overlap: float = 0.5
+    batch: int = 16
+    match: str = "mean_std"
+
+    def check(self) -> None:
+        if not self.grids or any(g < 1 for g in self.grids):
+            raise InputError(f"--grids: must be positive integers, got {self.grids}")
+        if not 0.0 <= self.overlap < 1.0:
+            raise InputError(f"--overlap: must be in [0, 1), got {self.overlap}")
+        if self.batch < 1:
+            raise InputError(f"--batch: must be >= 1, got {self.batch}")
+        if self.match not in MATCHES:
+            raise InputError(f"--match: must be one of {', '.join(MATCHES)}, got {self.match!r}")
+
+
+def positions(length: int, grid: int, overlap: float) -> tuple[int, list[int]]:
+    """(tile size, tile starts) along one axis: n = ceil((g − 1)/(1 − overlap)) + 1 tiles (2g − 1 at 50 %)
+    of the largest size that lets neighbours overlap by at most ``overlap`` of a tile (even at 50 %, so no
+    pixel is under three tiles), starts spread evenly so the tiles cover [0, length) exactly."""
+    if grid <= 1:
+        return length, [0]
+    n = int(math.ceil((grid - 1) / (1.0 - overlap) - 1e-9)) + 1
+    size = int(length // (1 + (n - 1) * (1.0 - overlap)))
+    if abs(overlap - 0.5) < 1e-9:
+        size -= size % 2
+    size = max(size, -(-(length + n - 1) // n))  # never leave a gap between rounded starts
+    size = max(1, min(size, length))
+    if size >= length:
+        return length, [0]
+    starts = np.rint(np.linspace(0, length - size, n)).astype(int)
+    return size, sorted(set(starts.tolist()))
+
+
+def axis_windows(length: int, size: int, starts: list[int]) -> np.ndarray:
+    """(n_tiles, size) 1-D windows; their placed sum is one at every position."""
+    out = np.ones((len(starts), size))
+    for i, s in enumerate(starts):
+        e = s + size
+        if i > 0:  # ramp up over the overlap with the previous tile
+            pe = starts[i - 1] + size
+            k = pe - s
+            if k > 0:
+                t = (np.arange(k) + 0.5) / k
+                out[i, :k] *= np.sin(0.5 * np.pi * t) ** 2
+        if i < len(starts) - 1:  # ramp down over the overlap with the next tile
+            ns = starts[i + 1]
+            k = e - ns
+            if k > 0:
+                t = (np.arange(k) + 0.5) / k
+                out[i, size - k:] *= np.cos(0.5 * np.pi * t) ** 2
+    return out
+
+
+def layout(h: int, w: int, grid: int, overlap: float):
+    """Tiles of one grid: list of (y0, x0), the tile size (th, tw), and the 1-D windows per axis."""
+    th, ys = positions(h, grid, overlap)
+    tw, xs = positions(w, grid, overlap)
+    wy = axis_windows(h, th, ys)
+    wx = axis_windows(w, tw, xs)
+    tiles = [(iy, ix, y, x) for iy, y in enumerate(ys) for ix, x in enumerate(xs)]
+    return tiles, (th, tw), wy, wx
+
+
+def edge_mask(rgb: np.ndarray) -> np.ndarray:
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    blur = cv2.GaussianBlur(grey, (0, 0), 20)
+    diff = np.abs(grey - blur)
+    mx = float(diff.max())
+    diff = diff / mx if mx > 0 else diff
+    m = cv2.GaussianBlur(diff, (0, 0), 40) * 5.0
+    return np.clip(m, 0.0, 0.999)
+
+
+def _match(tile: np.ndarray, ref: np.ndarray, how: str) -> np.ndarray:
+    t = tile.astype(np.float64)
+    if how == "none":
+        return t
+    ok = np.isfinite(t) & np.isfinite(ref)
+    if not ok.any():
+        return t
+    tm, rm = t[ok].mean(), ref[ok].mean()
+    if how == "mean":
+        return t - tm + rm
+    ts, rs = t[ok].std(), ref[ok].std()
+    return (t - tm) * (rs / ts if ts > 1e-12 else 1.0) + rm
+
+
+def fuse_grid(rgb: np.ndarray, base: np.ndarray, predictor: Predictor, grid: int, opt: TileOptions):
+    """The blended map of one grid, and the weight sum (one everywhere)."""
+    h, w = base.shape
+    tiles, (th, tw), wy, wx = layout(h, w, grid, opt.overlap)
+    crops = np.stack([rgb[y:y + th, x:x + tw] for _, _, y, x in tiles])
+    preds = predict_batched(predictor, crops, opt.batch)
+    acc = np.zeros((h, w))
+    wsum = np.zeros((h, w))
+    for (iy, ix, y, x), p in zip(tiles, preds):
+        win = np.outer(wy[iy], wx[ix])
+        m = _match(p, base[y:y + th, x:x + tw], opt.match)
+        acc[y:y + th, x:x + tw] += win * m
+        wsum[y:y + th, x:x + tw] += win
+    return acc / wsum, wsum
+
+
+def tiled_predict(rgb: np.ndarray, predictor: Predictor, opt: TileOptions = TileOptions()) -> dict:
+    """Tiled prediction of one RGB image (H, W, 3) uint8. Returns final, base, per-grid maps and the mask."""
+    opt.check()
+    base = predict_batched(predictor, rgb[None], 1)[0].astype(np.float64)
+    grids = {g: fuse_grid(rgb, base, predictor, g, opt)[0] for g in opt.grids}
+    fine = grids[opt.grids[-1]]
+    others = [grids[g] for g in opt.grids[:-1]]
+    medium = np.mean(others, axis=0) if others else fine
+    mask = edge_mask(rgb)
+    final = mask * fine + (1.0 - mask) * (medium + base) / 2.0
+    return {"final": final.astype(np.float32), "base": base, "grids": grids, "mask": mask}
+
+
+def calls_per_frame(h: int, w: int, opt: TileOptions) -> int:
+    """Predictor calls for one frame: the base pass plus ceil(tiles / batch) per grid."""
+    n = 1
+    for g in opt.grids:
+        tiles = len(layout(h, w, g, opt.overlap)[0])
+        n += math.ceil(tiles / opt.batch)
+    return n

@@ -1,0 +1,107 @@
+"""Depth Anything V2 through transformers' ``DepthAnythingForDepthEstimation``: building models and the
+predictor adapter used by ``orchardgen tile`` and ``orchardgen predict``.
+
+Model sources: ``da2-tiny`` (a small random configuration for tests and demos: *not pretrained*, and
+reported as such), a local Hugging Face model directory (``config.json`` + safetensors, loaded with
+``local_files_only=True``), or a directory holding one (a training run's ``best/``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from orchardgen.errors import InputError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def tiny_config(max_depth: int = 20, hidden: int = 32, layers: int = 4, heads: int = 2):
+    from transformers import DepthAnythingConfig, Dinov2Config
+
+    bb = Dinov2Config(hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=heads,
+                      intermediate_size=hidden * 2, patch_size=14, image_size=518,
+                      out_features=[f"stage{i}" for i in range(1, layers + 1)][-4:], reshape_hidden_states=False)
+    return DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[hidden // 2, hidden, hidden * 2, hidden * 2],
+                               fusion_hidden_size=hidden, head_hidden_size=max(8, hidden // 2),
+                               reassemble_hidden_size=hidden, depth_estimation_type="metric", max_depth=int(max_depth))
+
+
+def _hf_dir(path: Path) -> Path | None:
+    for cand in (path, path / "best", path / "model"):
+        if (cand / "config.json").is_file():
+            return cand
+    return None
+
+
+def build_model(source: str, seed: int = 0, max_depth: int = 20):
+    """(model, info). ``info['pretrained']`` is False for random initialisations."""
+    import torch
+    from transformers import DepthAnythingForDepthEstimation
+
+    if source in ("tiny", "da2-tiny"):
+        torch.manual_seed(seed)
+        m = DepthAnythingForDepthEstimation(tiny_config(max_depth))
+        return m, {"source": "tiny", "pretrained": False, "note": "random tiny configuration, not pretrained"}
+    p = Path(source)
+    if not p.exists():
+        raise InputError(f"--weights: {source}: no such file or directory")
+    d = _hf_dir(p) if p.is_dir() else None
+    if d is None:
+        raise InputError(f"--weights: {source}: not a Hugging Face model directory (no config.json)")
+    try:
+        m = DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--weights: {d}: cannot load the model: {str(exc).splitlines()[0]}") from None
+    info = {"source": str(d.resolve()), "pretrained": True}
+    meta = d / "orchardgen.json"
+    if meta.is_file():
+        info.update(json.loads(meta.read_text()).get("model_info", {}))
+    return m, info
+
+
+def lower_bound_size(h: int, w: int, size: int, multiple: int = 14) -> tuple[int, int]:
+    """DA2's 'lower bound' resize: scale so the shorter side is at least ``size``, keep the aspect ratio,
+    round each side up to a multiple of 14."""
+    s = size / min(h, w)
+    return (int(np.ceil(h * s / multiple) * multiple), int(np.ceil(w * s / multiple) * multiple))
+
+
+class DA2Predictor:
+    """The predictor protocol for a DA2 model: RGB uint8 batches in, depth at the input size out."""
+
+    def __init__(self, model, info: dict, input_size: int = 518, device: str = "cpu"):
+        import torch
+
+        self.model = model.eval().to(device)
+        self.info = info
+        self.input_size = input_size
+        self.device = device
+        kind = getattr(model.config, "depth_estimation_type", "metric")
+        self.kind = "metric" if kind == "metric" else "relative"
+        self.name = f"da2:{info.get('source')}"
+        self.calls = 0
+        self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+        self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+
+    def predict(self, images: np.ndarray) -> np.ndarray:
+        import torch
+        import torch.nn.functional as F
+
+        self.calls += 1
+        n, h, w = images.shape[:3]
+        x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+        x = (x - self._mean) / self._std
+        x = F.interpolate(x, size=lower_bound_size(h, w, self.input_size), mode="bicubic", align_corners=False)
+        with torch.no_grad():
+            d = self.model(pixel_values=x.to(self.device)).predicted_depth
+        d = F.interpolate(d[:, None].float(), size=(h, w), mode="bilinear", align_corners=False)[:, 0]
+        return d.cpu().numpy().astype(np.float32)
+
+
+def load_predictor(name_or_path: str, device: str = "cpu", input_size: int = 518) -> DA2Predictor:
+    model, info = build_model(name_or_path)
+    return DA2Predictor(model, info, input_size=input_size, device=device)
