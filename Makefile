@@ -31,9 +31,19 @@ dataset: setup
 	$(VENV)/bin/orchardgen dataset preview $(DATA) --out $(DATA)/preview
 	@echo "previews: $(DATA)/preview/index.html"
 
+RUN ?= runs/default
+WEIGHTS ?=
+TRAIN_CONFIG ?= configs/train_default.toml
+
+# Fine-tune DA2 on the `make dataset` output (tiny random init unless WEIGHTS=dir), predict the validation
+# frames and print validation metrics per mask. Rerunning resumes (and stops at once when finished).
 train: setup
-	@echo "make train: the training stage (Depth Anything V2 fine-tuning) is not built yet."
-	@exit 1
+	@test -f $(DATA)/dataset.json || $(MAKE) dataset DATA=$(DATA)
+	$(VENV)/bin/orchardgen train --data $(DATA) --config $(TRAIN_CONFIG) --out $(RUN) \
+		$(if $(WEIGHTS),--weights $(WEIGHTS),--init tiny) $(if $(wildcard $(RUN)/latest),--resume,)
+	$(VENV)/bin/orchardgen predict --data $(DATA) --run $(RUN) --name $(notdir $(RUN)) --split val
+	@for m in trunk tree spur; do $(VENV)/bin/orchardgen eval $(DATA) --pred $(notdir $(RUN)) --mask $$m --no-plots \
+		--out $(RUN)/eval_val_$$m.json || exit 1; done
 
 test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)

@@ -77,7 +77,7 @@ def table(doc: dict) -> str:
     rows = [head]
     for label, m in (("pooled", doc["pooled"]), ("per-image", doc["per_image"]),
                      ("median-scaled", doc["median_scaled"]["pooled"])):
-        rows.append(f"{label:14s}" + "".join(f"{m[n]:10.4f}" for n in names))
+        rows.append(f"{label:14s}" + "".join(f"{m[n]:10.4g}" for n in names))
     rows.append(f"{doc['pred']} on {doc['split']} {doc['mask']} pixels in {doc['range_m'][0]:g}–{doc['range_m'][1]:g} m:"
                 f" {doc['frames']} frames, {doc['pixels']} pixels, {doc['invalid_pixels']} non-positive predictions"
                 f" left out, {doc['frames_missing_prediction']} frames without a prediction")

@@ -31,8 +31,10 @@ def tiny_config(max_depth: int = 20, hidden: int = 32, layers: int = 4, heads: i
 
 
 def _hf_dir(path: Path) -> Path | None:
-    for cand in (path, path / "best", path / "model"):
-        if (cand / "config.json").is_file():
+    """The model directory: the path itself, or a training run's best/ checkpoint."""
+    for cand in (path / "best", path, path / "model"):
+        if (cand / "config.json").is_file() and any((cand / f).is_file() for f in (
+                "model.safetensors", "model.safetensors.index.json", "pytorch_model.bin")):
             return cand
     return None
 
@@ -51,7 +53,8 @@ def build_model(source: str, seed: int = 0, max_depth: int = 20):
         raise InputError(f"--weights: {source}: no such file or directory")
     d = _hf_dir(p) if p.is_dir() else None
     if d is None:
-        raise InputError(f"--weights: {source}: not a Hugging Face model directory (no config.json)")
+        raise InputError(f"--weights: {source}: not a Hugging Face model directory or a training run"
+                         " (no config.json with model weights)")
     try:
         m = DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True)
     except (OSError, ValueError) as exc:

@@ -1,0 +1,59 @@
+"""``orchardgen train``: fine-tune Depth Anything V2 on a dataset."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import click
+
+from orchardgen.errors import InputError
+
+log = logging.getLogger("orchardgen.train")
+
+
+@click.command("train")
+@click.option("--data", required=True, help="Dataset directory (orchardgen dataset build).")
+@click.option("--config", "config_path", default="configs/train_default.toml", show_default=True)
+@click.option("--out", required=True, help="Run directory.")
+@click.option("--weights", help="A Depth Anything V2 model directory to start from (overrides model.init).")
+@click.option("--init", type=click.Choice(["tiny"]), help="Start from a small random model (not pretrained).")
+@click.option("--resume", is_flag=True, help="Continue from RUN/latest exactly (optimizer, schedule, RNG, epoch).")
+@click.option("--max-steps", type=click.IntRange(min=1), help="Stop after this many steps (with a latest checkpoint).")
+@click.option("--device", help="cpu or cuda (default: cuda when available).")
+def train_cmd(data, config_path, out, weights, init, resume, max_steps, device) -> None:
+    """Fine-tune DA2 (metric head) with masked SiLog; writes best/ and latest/ checkpoints and metrics."""
+    from orchardgen.dataset import manifest
+    from orchardgen.train import config as configs
+
+    manifest.load(data)  # a finished dataset, or a one-line error
+    cfg = configs.load(config_path)
+    if init:
+        cfg.init = init
+    if weights and not Path(weights).exists():
+        raise InputError(f"--weights: {weights}: no such file or directory")
+    run = Path(out)
+    if not resume and (run / "latest").exists():
+        raise InputError(f"--out: {out} already holds a run; use --resume or another --out")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    import torch
+
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() and device != "cpu" else "gloo")
+    from orchardgen.train.loop import train
+
+    try:
+        s = train(data, cfg, run, weights=weights, resume=resume, max_steps=max_steps, device=device)
+    finally:
+        if world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    if int(os.environ.get("RANK", "0")) == 0:
+        m = s["model_info"]
+        click.echo(f"{s['stopped']}: {s['global_step']} steps, {s['epoch']} epochs; best validation SiLog"
+                   f" {s['best_val_silog'] if s['best_val_silog'] is None else round(s['best_val_silog'], 4)};"
+                   f" {s['trainable_parameters']:,}/{s['parameters']:,} parameters trained; model"
+                   f" {'pretrained' if m.get('pretrained') else 'NOT pretrained (random init)'}: {m['source']}")
+        click.echo(f"wrote {run / 'best'}, {run / 'latest'}, {run / 'metrics.csv'}")
+        log.debug(json.dumps(s["history"]))
