@@ -254,7 +254,8 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
     if resume:
         state.update(load_latest(run, model, opt, sched))
     if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(model)
+        # Some DINOv2 parameters (the mask token) take no part in a depth forward pass.
+        model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     core = model.module if world > 1 else model
     val_ds = ShardFrames(data_dir, cfg.val_split, cfg.size, cfg.seed, False, cfg.camera_sets or None, 0,
                          cfg.depth_range) if rank == 0 else None
@@ -296,11 +297,11 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
             sched.step()
             state["step_in_epoch"] = i + 1
             state["global_step"] += 1
-            state["epoch_loss_sum"] += float(loss)
+            state["epoch_loss_sum"] += float(loss.detach())
             steps_now += 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.4f}")
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4f}")
             if max_steps is not None and steps_now >= max_steps:
                 stopped = "max_steps"
                 break

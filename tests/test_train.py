@@ -1,0 +1,213 @@
+"""Depth Anything V2 fine-tuning: losses, learning, exact resume, LoRA, saved runs, DDP, end to end."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from orchardgen.train import losses  # noqa: E402
+from tests.conftest import DATA, ROOT, run_process  # noqa: E402
+
+CONFIG = DATA / "train_tiny.toml"
+
+
+def test_silog_by_hand():
+    pred = torch.tensor([[[1.0, 2.0], [4.0, 8.0]]])
+    gt = torch.tensor([[[2.0, 2.0], [2.0, 2.0]]])
+    mask = torch.tensor([[[True, True], [True, False]]])
+    d = np.log([2 / 1, 2 / 2, 2 / 4])
+    want = math.sqrt(np.mean(d ** 2) - 0.5 * np.mean(d) ** 2)
+    assert float(losses.silog(pred, gt, mask, 0.5)) == pytest.approx(want, rel=1e-6)
+    assert float(losses.silog(pred, gt, mask, 1.0)) == pytest.approx(math.sqrt(np.var(d)), rel=1e-5)
+
+
+def test_box_modes_by_hand():
+    pred = torch.tensor([[[1.0, 2.0, 3.0, 4.0]], [[1.0, 1.0, 1.0, 1.0]]])
+    gt = torch.tensor([[[1.5, 2.0, 2.0, 3.0]], [[2.0, 2.0, 2.0, 2.0]]])
+    t = torch.tensor([[[True, True, False, False]], [[True, False, False, False]]])
+    b = torch.tensor([[[False, False, True, True]], [[False, True, True, False]]])
+    present = torch.tensor([True, False])  # frame 2 has no box: its "box" pixels must not count
+
+    def sl(mask, w=None):
+        m = mask.numpy()
+        d = np.log(gt.numpy()[m]) - np.log(pred.numpy()[m])
+        if w is None:
+            return math.sqrt(np.mean(d * d) - 0.5 * np.mean(d) ** 2)
+        ww = w[m]
+        md, md2 = np.sum(ww * d) / ww.sum(), np.sum(ww * d * d) / ww.sum()
+        return math.sqrt(md2 - 0.5 * md * md)
+
+    bb = b.clone()
+    bb[1] = False
+    T = sl(t)
+    assert float(losses.box_loss(pred, gt, t, b, present, "none")) == pytest.approx(T, rel=1e-6)
+    assert float(losses.box_loss(pred, gt, t, b, present, "union")) == pytest.approx(sl(t | bb), rel=1e-6)
+    w = np.where(bb.numpy() & ~t.numpy(), t.sum().item() / bb.sum().item(), 1.0)
+    assert float(losses.box_loss(pred, gt, t, b, present, "weighted")) == pytest.approx(sl(t | bb, w), rel=1e-6)
+    assert float(losses.box_loss(pred, gt, t, b, present, "balanced")) == pytest.approx(0.5 * T + 0.5 * sl(bb), rel=1e-6)
+    l1 = np.mean(np.abs(pred.numpy()[bb.numpy()] - gt.numpy()[bb.numpy()]))
+    assert float(losses.box_loss(pred, gt, t, b, present, "anchor", box_lambda=0.2)) == pytest.approx(T + 0.2 * l1,
+                                                                                                      rel=1e-6)
+    # No frame with a box: every mode is the plain target loss.
+    none = torch.tensor([False, False])
+    for mode in losses.BOX_MODES:
+        assert float(losses.box_loss(pred, gt, t, b, none, mode)) == pytest.approx(T, rel=1e-6)
+
+
+pytestmark_data = pytest.mark.blender
+
+
+def _cfg(**over):
+    from orchardgen.train import config
+
+    c = config.load(CONFIG)
+    for k, v in over.items():
+        setattr(c, k, v)
+    return c
+
+
+@pytest.mark.blender
+def test_loader_keeps_depth_unmixed_and_splits_ranks(ref):
+    from orchardgen.train.data import ShardFrames
+
+    ds = ShardFrames(ref, "train", size=56, seed=0, train=True, shuffle_buffer=4)
+    gt_values = set()
+    from orchardgen import dataset
+
+    for f in dataset.open(ref).frames(split="train"):
+        gt_values |= set(np.unique(f["depth"]).tolist())
+    for s in ds:
+        assert s["image"].shape == (3, 56, 56) and s["masks"].shape == (4, 56, 56)
+        # Nearest-neighbour resizing: every depth value exists in the ground truth.
+        assert set(np.unique(s["depth"].numpy()).tolist()) <= gt_values
+    a = [s["frame_id"] for s in ShardFrames(ref, "train", 56, 0, True, None, 0, rank=0, world=2)]
+    b = [s["frame_id"] for s in ShardFrames(ref, "train", 56, 0, True, None, 0, rank=1, world=2)]
+    assert len(a) == len(b) == 4 and not set(a) & set(b)
+
+
+def _state(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.blender
+def test_few_steps_lower_the_loss(ref, tmp_path):
+    from orchardgen.train.data import ShardFrames
+    from orchardgen.train.loop import make_model
+
+    cfg = _cfg()
+    from orchardgen.train.loop import train
+
+    model, _ = make_model(cfg, None)
+    batch = next(iter(torch.utils.data.DataLoader(ShardFrames(ref, "train", 56, 0, False), batch_size=4)))
+
+    def loss_of(m):
+        m.eval()
+        with torch.no_grad():
+            p = m(pixel_values=batch["image"]).predicted_depth
+        return float(losses.silog(p, batch["depth"], batch["masks"][:, 0]))
+
+    before = loss_of(model)
+    cfg.epochs, cfg.patience = 6, 6
+    train(ref, cfg, tmp_path / "run", progress=False)
+    from orchardgen.train.da2 import build_model
+
+    _, info = build_model(str(tmp_path / "run"))
+    assert info["pretrained"] is False and info["fine_tuned"] is True  # a tiny init stays "not pretrained"
+    from safetensors.torch import load_file
+
+    model.load_state_dict(load_file(str(tmp_path / "run" / "latest" / "model.safetensors")))
+    history = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"], history
+    assert loss_of(model) < 0.7 * before
+
+
+@pytest.mark.blender
+def test_resume_2_plus_2_equals_4(ref, tmp_path):
+    from safetensors.torch import load_file
+
+    from orchardgen.train.loop import train
+
+    cfg = _cfg(epochs=2)
+    train(ref, cfg, tmp_path / "a", max_steps=4, progress=False)
+    train(ref, cfg, tmp_path / "b", max_steps=2, progress=False)
+    train(ref, cfg, tmp_path / "b", max_steps=2, resume=True, progress=False)
+    a = load_file(str(tmp_path / "a" / "latest" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "latest" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    sa = json.loads((tmp_path / "a" / "latest" / "train_state.json").read_text())
+    sb = json.loads((tmp_path / "b" / "latest" / "train_state.json").read_text())
+    assert sa["global_step"] == sb["global_step"] == 4 and sa["scheduler"] == sb["scheduler"]
+
+
+def test_lora_trainable_count_and_merged_equivalence():
+    from orchardgen.train.da2 import build_model
+    from orchardgen.train.loop import apply_lora, plain_model, trainable_parameters
+
+    base, _ = build_model("tiny")
+    n_base = sum(p.numel() for p in base.parameters())
+    enc = sum(p.numel() for n, p in base.named_parameters() if "backbone" in n)
+    lm = apply_lora(base, rank=4, alpha=8)
+    trainable, total = trainable_parameters(lm)
+    hidden, layers = 32, 4
+    lora_params = layers * 3 * 4 * (hidden + hidden)  # q, k, v per layer: A (r x h) + B (h x r)
+    assert trainable == (n_base - enc) + lora_params
+    for n, p in lm.named_parameters():
+        if "lora_B" in n:
+            torch.nn.init.normal_(p, std=0.05)  # B starts at zero; make the adapters do something
+    x = torch.randn(1, 3, 56, 84)
+    lm.eval()
+    merged = plain_model(lm).eval()
+    with torch.no_grad():
+        a = lm(pixel_values=x).predicted_depth
+        b = merged(pixel_values=x).predicted_depth
+    assert not any("lora" in n for n, _ in merged.named_parameters())
+    assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.blender
+def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
+    run = tmp_path / "run"
+    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", run)
+    assert res.returncode == 0, res.stderr
+    assert "NOT pretrained" in res.stdout
+    for f in ("best/config.json", "best/model.safetensors", "best/orchardgen.json", "latest/model.safetensors",
+              "metrics.csv", "metrics.json", "metrics.png", "summary.json"):
+        assert (run / f).is_file(), f
+    assert not list(run.rglob("*.bin")) and not list(run.rglob("*.pt"))  # safetensors, no pickle
+    assert len((run / "metrics.csv").read_text().splitlines()) == 3
+    res = run_process("predict", "--data", ref, "--run", run, "--name", "ft", "--split", "val", "--input-size", "56",
+                      env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"})
+    assert res.returncode == 0, res.stderr
+    res = run_process("eval", ref, "--pred", "ft", "--mask", "trunk", "--no-plots", "--out", tmp_path / "e.json")
+    assert res.returncode == 0, res.stderr
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["frames"] > 0 and math.isfinite(e["pooled"]["rmse"])
+    shutil_rm = __import__("shutil").rmtree
+    shutil_rm(ref / "predictions" / "ft")
+    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", run)
+    assert res.returncode == 2 and "already holds a run" in res.stderr
+    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", tmp_path / "x", "--weights",
+                      tmp_path / "missing")
+    assert res.returncode == 2 and "missing: no such file or directory" in res.stderr
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_ddp_two_process_gloo_smoke(ref, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "orchardgen.cli", "train", "--data", str(ref), "--config", str(CONFIG), "--out", str(run),
+           "--device", "cpu", "--max-steps", "2"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.loads((run / "summary.json").read_text())
+    assert doc["global_step"] == 2
+    assert json.loads((run / "run_config.json").read_text())["world_size"] == 2
