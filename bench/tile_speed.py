@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from orchardgen import tiling
-from orchardgen.train.da2 import DA2Predictor, tiny_config
+from orchardgen.train.da2 import DA2Predictor, tiny_config, use_fused_attention
 
 
 def main():
@@ -22,7 +22,7 @@ def main():
     from transformers import DepthAnythingForDepthEstimation
 
     torch.manual_seed(0)
-    model = DepthAnythingForDepthEstimation(tiny_config(hidden=args.hidden))
+    model = use_fused_attention(DepthAnythingForDepthEstimation(tiny_config(hidden=args.hidden)))
     params = sum(p.numel() for p in model.parameters())
     rng = np.random.default_rng(0)
     img = (rng.random((1080, 1920, 3)) * 255).astype(np.uint8)

@@ -60,6 +60,7 @@ def _register() -> None:
 
     cli.add_command(trees.group)
     cli.add_command(render.render)
+    cli.add_command(render.devices_cmd)
     cli.add_command(dataset.group)
     cli.add_command(calib.predictions_group)
     cli.add_command(calib.calibrate_group)

@@ -91,14 +91,19 @@ def _default_task_index(task_index):
 @click.option("--jobs", "jobs_n", type=click.IntRange(min=1), default=1, show_default=True,
               help="Local render processes at once (threads are shared between them).")
 @click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
-def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed) -> None:
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
+              help="Cycles device (default: the scene recipe's).")
+@click.option("--gpu-mode", type=click.Choice(["per-task", "all"]), default="per-task", show_default=True,
+              help="With several GPUs: one GPU per local job (CUDA_VISIBLE_DEVICES), or all GPUs for each job.")
+def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, gpu_mode) -> None:
     """Render this array task's share of the plan into shards; resumes; finalizes when all is done."""
     from orchardgen.dataset.build import build
 
     idx = _default_task_index(task_index)
     if idx >= num_tasks:
         raise InputError(f"--task-index: must be in 0..{num_tasks - 1}, got {idx}")
-    r = build(recipe, out, task_index=idx, num_tasks=num_tasks, jobs_n=jobs_n, retry_failed=retry_failed)
+    r = build(recipe, out, task_index=idx, num_tasks=num_tasks, jobs_n=jobs_n, retry_failed=retry_failed,
+              device=device, gpu_mode=gpu_mode)
     click.echo(f"array task {idx}/{num_tasks}: {r['selected']} tasks: {r['skipped']} already done, {r['ran']} rendered,"
                f" {r['failed']} failed" + (f", {r['failed_before']} failed before (use --retry-failed)"
                                            if r["failed_before"] else ""))

@@ -36,15 +36,15 @@ def parse_resolution(value: str | None):
 @click.option("--material", help="Bark material (default: the recipe's).")
 @click.option("--texture-dir", type=click.Path(), help="Your own bark images (colour + normal map) instead.")
 @click.option("--denoise", type=click.Choice(["none", "oidn"]), help="Denoiser (default: the recipe's).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
+              help="Cycles device (default: the recipe's; auto = OptiX, then CUDA, then HIP, then CPU).")
 @click.option("--gt-only", is_flag=True, help="Depth and labels only: 1 sample, no denoising, no bounces.")
 @click.option("--preview", is_flag=True, help="Also write a contact sheet per frame (<frame_id>.preview.png).")
-def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, material, texture_dir, denoise, gt_only,
-           preview) -> None:
+def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, material, texture_dir, denoise, device,
+           gt_only, preview) -> None:
     """Render a tree with a scene recipe: RGB, planar metric depth, labels, K and pose per camera."""
-    from orchardgen import frames
     from orchardgen.scene import job as jobs
     from orchardgen.scene import recipe as recipes
-    from orchardgen.scene.run import run_job
     from orchardgen.trees import model
 
     rec = recipes.load(recipe)
@@ -59,8 +59,22 @@ def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, mater
         raise InputError(f"--out: {out} exists and is not a directory")
     built = [jobs.build(rec, tree, tree_path, cs, out_dir=out_dir, seed=seed,
                         samples=samples or rec.render.samples, gt_only=gt_only, material=material,
-                        texture_dir=texture_dir, denoise=denoise) for cs in sets]
+                        texture_dir=texture_dir, denoise=denoise, device=device) for cs in sets]
     total = sum(len(j["frames"]) for j in built)
+    existed = out_dir.exists()
+    try:
+        _render_jobs(sets, built, tree, out_dir, total, preview)
+    except BaseException:
+        if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()  # nothing was rendered: leave nothing behind
+        raise
+    click.echo(f"rendered {total} frames of {tree.tree_id} to {out_dir}")
+
+
+def _render_jobs(sets, built, tree, out_dir, total, preview) -> None:
+    from orchardgen import frames
+    from orchardgen.scene.run import run_job
+
     done = 0
     for cs, job in zip(sets, built):
         def progress(i, n, fid, secs):
@@ -74,4 +88,23 @@ def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, mater
             for fr in job["frames"]:
                 f = frames.read(out_dir, fr["frame_id"])
                 write_contact_sheet(out_dir / f"{fr['frame_id']}.preview.png", f["rgb"], f["depth"], f["labels"])
-    click.echo(f"rendered {total} frames of {tree.tree_id} to {out_dir}")
+
+
+@click.command("devices")
+def devices_cmd() -> None:
+    """The render devices Cycles reports on this machine (in a fresh Blender process)."""
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "orchardgen.render.worker", "--list-devices"], capture_output=True,
+                         text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"listing devices failed: {res.stderr.strip().splitlines()[-1:]}")
+    found = json.loads(res.stdout.strip().splitlines()[-1])
+    from orchardgen.render.devices import GPU_TYPES
+
+    auto = next((t for t in GPU_TYPES if t in found), "CPU")
+    for t, names in found.items():
+        click.echo(f"{t:6s} {len(names)}: {', '.join(names)}")
+    click.echo(f"--device auto would use: {auto.lower()}")

@@ -66,7 +66,8 @@ def task_lock(data_dir, task):
         os.close(fd)
 
 
-def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None) -> dict:
+def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None, device: str | None = None,
+             env: dict | None = None) -> dict:
     """Render one task and write its shard and sidecar. Returns the sidecar."""
     data = Path(data_dir)
     scene = scene_recipes.load(plan["scene"]["path"])
@@ -82,12 +83,13 @@ def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None) -> d
     tree = model.load(tree_path)
     work = data / ".work" / task["task_id"]
     job = jobs.build(scene, tree, tree_path, cs, out_dir=work, seed=task["seed"], samples=render["samples"],
-                     gt_only=render["gt_only"], material=task["material"], denoise=render["denoise"], threads=threads)
+                     gt_only=render["gt_only"], material=task["material"], denoise=render["denoise"], threads=threads,
+                     device=device)
     if len(job["frames"]) != task["frames"]:
         raise RuntimeError(f"task {task['task_id']}: {len(job['frames'])} frames, the plan says {task['frames']}")
     job["resume"] = True
     t0 = time.perf_counter()
-    timing = run_job(job, work / ".job.json", on_frame)
+    timing = run_job(job, work / ".job.json", on_frame, env=env)
     ids = [f["frame_id"] for f in job["frames"]]
     first = json.loads(frames.paths(work, ids[0])["meta"].read_text())
     sp = shards.shard_path(data, task)
@@ -95,7 +97,8 @@ def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None) -> d
                  shards.file_metadata(task, first))
     sidecar = shards.write_sidecar(data, task, len(ids), {
         "versions": {"orchardgen": __version__, "bpy": first["versions"]["bpy"]},
-        "device": job["settings"]["device"],
+        "device": sorted({json.loads(frames.paths(work, f)["meta"].read_text())["render"]["device"] for f in ids}),
+        "device_info": first["render"].get("device_info"),
         "threads": threads,
         "frames": ids,
         "render_seconds": round(time.perf_counter() - t0, 3),
@@ -118,8 +121,31 @@ def _progress(total_frames: int):
     return None, (lambda: None), None
 
 
+def gpu_slots(jobs_n: int, mode: str) -> list[dict | None]:
+    """Per local job, the environment that pins it to GPUs: with ``per-task``, job k sees GPU k mod n
+    (CUDA_VISIBLE_DEVICES / HIP_VISIBLE_DEVICES); with ``all``, every job sees every GPU."""
+    if mode == "all":
+        return [None] * jobs_n
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible:
+        ids = [v for v in visible.split(",") if v.strip()]
+    else:
+        import shutil
+        import subprocess
+
+        ids = []
+        if shutil.which("nvidia-smi"):
+            out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True)
+            ids = [str(i) for i, line in enumerate(out.stdout.splitlines()) if line.startswith("GPU")]
+    if not ids:
+        return [None] * jobs_n
+    return [{"CUDA_VISIBLE_DEVICES": ids[k % len(ids)], "HIP_VISIBLE_DEVICES": ids[k % len(ids)]}
+            for k in range(jobs_n)]
+
+
 def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, jobs_n: int = 1,
-          retry_failed: bool = False, threads: int | None = None) -> dict:
+          retry_failed: bool = False, threads: int | None = None, device: str | None = None,
+          gpu_mode: str = "per-task") -> dict:
     """Run this array task's share of the plan. Returns counts; finalizes when every task is done."""
     recipe, plan = prepare(recipe_path, data_dir)
     data = Path(data_dir)
@@ -141,6 +167,11 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
     done_frames = [0]
     started = time.perf_counter()
     results = {"done": 0, "failed": 0, "busy": 0}
+    import queue
+
+    slots: queue.Queue = queue.Queue()
+    for env in gpu_slots(jobs_n, gpu_mode):
+        slots.put(env)
 
     def one(t):
         with task_lock(data, t) as locked:
@@ -152,7 +183,11 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
                 return
             try:
                 t0 = time.perf_counter()
-                run_task(data, plan, t, per_job, on_frame)
+                env = slots.get()
+                try:
+                    run_task(data, plan, t, per_job, on_frame, device=device, env=env)
+                finally:
+                    slots.put(env)
                 done_frames[0] += t["frames"]
                 results["done"] += 1
                 if bar is None:

@@ -87,7 +87,6 @@ def configure(bpy, scene, s: dict) -> None:
 
     scene.render.engine = "CYCLES"
     cyc = scene.cycles
-    cyc.device = "CPU"
     cyc.samples = int(s["samples"])
     cyc.use_adaptive_sampling = False
     cyc.use_denoising = s["denoise"] == "oidn"
@@ -117,12 +116,13 @@ def configure(bpy, scene, s: dict) -> None:
 
 
 def build_scene(bpy, job: dict):
-    from orchardgen.render import compat
+    from orchardgen.render import compat, devices
     from orchardgen.render.materials import scene_materials
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     configure(bpy, scene, job["settings"])
+    job["device_info"] = devices.configure(bpy, scene, job["settings"].get("device", "cpu"))
     light = job["lighting"]
     world = bpy.data.worlds.new("world")
     scene.world = world
@@ -253,7 +253,8 @@ def run(job: dict) -> None:
                 "box_to_world": fr["box_to_world"],
                 "lens": lens.to_dict(),
                 "conventions": job["conventions"],
-                "render": dict(job["settings"]),
+                "render": {**job["settings"], "device": job["device_info"]["device"],
+                           "device_info": job["device_info"]},
                 "lighting": job["lighting"],
                 "recipe": job["recipe"],
                 "versions": {"orchardgen": job["orchardgen_version"], "bpy": bpy.app.version_string},
@@ -271,13 +272,29 @@ def run(job: dict) -> None:
                                   "total_s": time.perf_counter() - t_start}), flush=True)
 
 
+INPUT_ERROR = "ORCHARDGEN-INPUT-ERROR: "
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--list-devices"]:
+        import bpy
+
+        from orchardgen.render.devices import enumerate_devices
+
+        print(json.dumps(enumerate_devices(bpy)))
+        return 0
     if len(argv) != 1:
-        print("usage: python -m orchardgen.render.worker JOB.json", file=sys.stderr)
+        print("usage: python -m orchardgen.render.worker JOB.json | --list-devices", file=sys.stderr)
         return 2
+    from orchardgen.render.devices import DeviceMissing
+
     job = json.loads(Path(argv[0]).read_text())
-    run(job)
+    try:
+        run(job)
+    except DeviceMissing as exc:
+        print(INPUT_ERROR + str(exc), file=sys.stderr, flush=True)
+        return 2
     return 0
 
 

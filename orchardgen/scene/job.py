@@ -145,7 +145,7 @@ def box_to_world(recipe: SceneRecipe, K: np.ndarray, cam2world: np.ndarray, widt
 
 def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed: int, samples: int,
           gt_only: bool = False, material: str | None = None, texture_dir=None, denoise: str | None = None,
-          threads: int | None = None, extra_objects: list[dict] | None = None) -> dict:
+          threads: int | None = None, extra_objects: list[dict] | None = None, device: str | None = None) -> dict:
     """The job for one (tree, camera set) scene."""
     material = material or recipe.tree.material
     if material not in BARK_MATERIALS and texture_dir is None:
@@ -184,7 +184,7 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
         "threads": int(threads or cpu_threads()),
         "segments": recipe.render.segments,
         "gt_only": gt_only,
-        "device": "cpu",
+        "device": device or recipe.render.device,
     }
     frames = []
     for v in expand(cs, seed):

@@ -30,6 +30,7 @@ class RenderSettings:
     seed: int = 0
     segments: int = 32
     max_bounces: int = 4
+    device: str = "auto"  # auto | cpu | cuda | optix | hip
 
 
 @dataclass(frozen=True)
@@ -220,6 +221,7 @@ def load(path) -> SceneRecipe:
         seed=r.int("seed", d.seed, lo=0, hi=2**31 - 1),
         segments=r.int("segments", d.segments, lo=3, hi=256),
         max_bounces=r.int("max_bounces", d.max_bounces, lo=0, hi=1024),
+        device=r.str("device", d.device, choices=("auto", "cpu", "cuda", "optix", "hip")),
     )
     intr = _intrinsics(t.sub("intrinsics"), Intrinsics())
 

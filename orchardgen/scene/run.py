@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from orchardgen import atomic
+from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.render")
 
@@ -20,7 +21,8 @@ class RenderFailed(RuntimeError):
     """The Blender worker exited with an error."""
 
 
-def run_job(job: dict, job_path, on_frame: Callable[[int, int, str, float], None] | None = None) -> dict:
+def run_job(job: dict, job_path, on_frame: Callable[[int, int, str, float], None] | None = None,
+            env: dict | None = None) -> dict:
     """Write the job file, render it in a worker process, and return its timings.
 
     Returns ``{"scene": {...}, "frames": [{frame_id, render_s, exr_read_s, encode_s, frame_s}, ...],
@@ -29,7 +31,7 @@ def run_job(job: dict, job_path, on_frame: Callable[[int, int, str, float], None
     import time
 
     atomic.write_text(job_path, json.dumps(job))
-    env = dict(os.environ)
+    env = {**os.environ, **(env or {})}
     env.setdefault("PYTHONUNBUFFERED", "1")
     cmd = [sys.executable, "-m", "orchardgen.render.worker", str(job_path)]
     t0 = time.perf_counter()
@@ -50,6 +52,11 @@ def run_job(job: dict, job_path, on_frame: Callable[[int, int, str, float], None
     stderr = proc.stderr.read() if proc.stderr else ""
     rc = proc.wait()
     out["process_s"] = time.perf_counter() - t0
+    marker = "ORCHARDGEN-INPUT-ERROR: "
+    for line in stderr.splitlines():
+        if line.startswith(marker):
+            Path(job_path).unlink(missing_ok=True)
+            raise InputError(line[len(marker):])
     if rc != 0:
         tail = "\n".join(stderr.strip().splitlines()[-15:])
         raise RenderFailed(f"render worker for {job_path} exited with status {rc}:\n{tail}")

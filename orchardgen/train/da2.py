@@ -25,9 +25,20 @@ def tiny_config(max_depth: int = 20, hidden: int = 32, layers: int = 4, heads: i
     bb = Dinov2Config(hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=heads,
                       intermediate_size=hidden * 2, patch_size=14, image_size=518,
                       out_features=[f"stage{i}" for i in range(1, layers + 1)][-4:], reshape_hidden_states=False)
-    return DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[hidden // 2, hidden, hidden * 2, hidden * 2],
-                               fusion_hidden_size=hidden, head_hidden_size=max(8, hidden // 2),
-                               reassemble_hidden_size=hidden, depth_estimation_type="metric", max_depth=int(max_depth))
+    cfg = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[hidden // 2, hidden, hidden * 2, hidden * 2],
+                              fusion_hidden_size=hidden, head_hidden_size=max(8, hidden // 2),
+                              reassemble_hidden_size=hidden, depth_estimation_type="metric", max_depth=int(max_depth))
+    return cfg
+
+
+def use_fused_attention(model):
+    """Run the DINOv2 encoder with PyTorch's fused attention (about twice as fast as the eager path on the
+    CPU, same results). transformers does not offer it for the whole DepthAnything model, so it is set on
+    the backbone's config, which the attention layers read at run time."""
+    backbone = getattr(model, "backbone", None)
+    if backbone is not None and hasattr(backbone, "config"):
+        backbone.config._attn_implementation = "sdpa"
+    return model
 
 
 def _hf_dir(path: Path) -> Path | None:
@@ -46,7 +57,7 @@ def build_model(source: str, seed: int = 0, max_depth: int = 20):
 
     if source in ("tiny", "da2-tiny"):
         torch.manual_seed(seed)
-        m = DepthAnythingForDepthEstimation(tiny_config(max_depth))
+        m = use_fused_attention(DepthAnythingForDepthEstimation(tiny_config(max_depth)))
         return m, {"source": "tiny", "pretrained": False, "note": "random tiny configuration, not pretrained"}
     p = Path(source)
     if not p.exists():
@@ -56,7 +67,7 @@ def build_model(source: str, seed: int = 0, max_depth: int = 20):
         raise InputError(f"--weights: {source}: not a Hugging Face model directory or a training run"
                          " (no config.json with model weights)")
     try:
-        m = DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True)
+        m = use_fused_attention(DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True))
     except (OSError, ValueError) as exc:
         raise InputError(f"--weights: {d}: cannot load the model: {str(exc).splitlines()[0]}") from None
     info = {"source": str(d.resolve()), "pretrained": True}
