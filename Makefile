@@ -63,6 +63,8 @@ bench: setup
 	$(PY) bench/render_speed.py
 	$(PY) bench/reader_speed.py
 	$(PY) bench/calib_speed.py
+	$(PY) bench/tile_speed.py
+	$(PY) bench/train_speed.py
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup

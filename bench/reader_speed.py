@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from orchardgen import frames
 from orchardgen.dataset import shard as shards
 from orchardgen.scene import job as jobs
 from orchardgen.scene import recipe as recipes

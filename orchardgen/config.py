@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import math
 import tomllib
-from pathlib import Path
 
-from orchardgen.errors import InputError
+from orchardgen.errors import InputError, read_text
 
 _MISSING = object()
 
@@ -39,17 +38,8 @@ class Table:
 
     @classmethod
     def load(cls, path) -> "Table":
-        p = Path(path)
         try:
-            raw = p.read_bytes()
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such file") from None
-        except IsADirectoryError:
-            raise InputError(f"{path}: is a directory, expected a TOML recipe") from None
-        try:
-            data = tomllib.loads(raw.decode("utf-8"))
-        except UnicodeDecodeError:
-            raise InputError(f"{path}: not a TOML file (not UTF-8 text)") from None
+            data = tomllib.loads(read_text(path, "a TOML recipe"))
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"{path}: not valid TOML: {exc}") from None
         return cls(data, str(path))

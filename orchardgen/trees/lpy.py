@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchardgen.errors import InputError
+from orchardgen.errors import InputError, parse_json, read_text
 from orchardgen.trees.model import KINDS, Tree, from_arrays
 
 PREFIX_KIND = {
@@ -81,17 +81,7 @@ def _pos(path, where: str, v) -> float:
 
 
 def _read(path) -> dict:
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, expected an L-Py metadata JSON file") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not valid JSON: not UTF-8 text") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON: line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    doc = parse_json(read_text(path, "an L-Py metadata JSON file"), path)
     if not isinstance(doc, dict):
         raise InputError(f"{path}: document must be a JSON object")
     for key in ("hierarchy", "branch_locations", "cylinder_data"):

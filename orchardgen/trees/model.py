@@ -28,12 +28,11 @@ import json
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from orchardgen import atomic
-from orchardgen.errors import InputError
+from orchardgen.errors import InputError, parse_json, read_text
 
 SCHEMA = "orchardgen.tree/1"
 ARCHITECTURES = ("envy", "ufo", "qsm", "other")
@@ -290,29 +289,12 @@ def _check_acyclic(path, parent: np.ndarray) -> None:
 
 
 def loads(text: str, path="<memory>") -> Tree:
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON: line {exc.lineno} column {exc.colno}: {exc.msg}") from None
-    return from_document(doc, path)
+    return from_document(parse_json(text, path), path)
 
 
 def load(path) -> Tree:
     """Read and validate a tree file."""
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, expected a tree JSON file") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not valid JSON: not UTF-8 text") from None
-    return loads(text, path)
+    return loads(read_text(path, "a tree JSON file"), path)
 
 
 def _num(x: float) -> float | int:

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchardgen.errors import InputError
+from orchardgen.errors import InputError, read_text
 from orchardgen.trees.model import KINDS, Tree, from_arrays
 
 COLUMNS = ("radius", "length", "start_x", "start_y", "start_z", "axis_x", "axis_y", "axis_z", "parent",
@@ -42,15 +42,7 @@ _SPLIT = re.compile(r"[,\t; ]+")
 
 def read_table(path) -> np.ndarray:
     """Parse the table into an (n, 17) float64 array, with line-numbered errors."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, expected a TreeQSM cylinder table") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text table (not UTF-8)") from None
+    text = read_text(path, "a TreeQSM cylinder table")
     rows = []
     first_data = True
     for lineno, line in enumerate(text.splitlines(), start=1):
