@@ -88,6 +88,19 @@ def test_loader_keeps_depth_unmixed_and_splits_ranks(ref):
     a = [s["frame_id"] for s in ShardFrames(ref, "train", 56, 0, True, None, 0, rank=0, world=2)]
     b = [s["frame_id"] for s in ShardFrames(ref, "train", 56, 0, True, None, 0, rank=1, world=2)]
     assert len(a) == len(b) == 4 and not set(a) & set(b)
+    # Curriculum and camera-set filters: only the named sets' frames.
+    front = [s["frame_id"] for s in ShardFrames(ref, "train", 56, 0, True, ["front"], 0)]
+    assert front and all(".front." in f for f in front)
+    from orchardgen.errors import InputError
+    from orchardgen.train import config
+
+    bad = CONFIG.parent / f"bad_train_{__import__('os').getpid()}.toml"
+    bad.write_text(CONFIG.read_text() + "\n[curriculum]\nepochs = 1\n")
+    try:
+        with pytest.raises(InputError, match="curriculum.camera_sets: the curriculum needs"):
+            config.load(bad)
+    finally:
+        bad.unlink()
 
 
 def _state(model):
@@ -211,3 +224,37 @@ def test_ddp_two_process_gloo_smoke(ref, tmp_path):
     doc = json.loads((run / "summary.json").read_text())
     assert doc["global_step"] == 2
     assert json.loads((run / "run_config.json").read_text())["world_size"] == 2
+
+
+def test_lite_fpn_head_shapes_params_and_lora():
+    from orchardgen.train.da2 import build_model
+    from orchardgen.train.litefpn import LiteFPNDepth
+    from orchardgen.train.loop import apply_lora, trainable_parameters
+
+    base, _ = build_model("tiny")
+    dpt_head = sum(p.numel() for n, p in base.named_parameters() if "backbone" not in n)
+    m = LiteFPNDepth(base, width=32)
+    x = torch.randn(2, 3, 56, 84)
+    d = m(pixel_values=x).predicted_depth
+    assert d.shape == (2, 56, 84) and torch.all(d > 0) and torch.all(d < 20)
+    lite_head = sum(p.numel() for p in m.head.parameters())
+    assert 0 < lite_head < dpt_head
+    d.mean().backward()
+    assert all(p.grad is not None for p in m.head.parameters())
+    lm = apply_lora(LiteFPNDepth(build_model("tiny")[0], width=32), rank=2, alpha=4)
+    trainable, _ = trainable_parameters(lm)
+    assert trainable == lite_head + 4 * 3 * 2 * (32 + 32)
+
+
+@pytest.mark.blender
+def test_lite_fpn_run_saves_and_loads(ref, tmp_path):
+    from orchardgen.train.da2 import load_predictor
+    from orchardgen.train.loop import train
+
+    cfg = _cfg(head="lite_fpn", lite_fpn_width=16, epochs=1)
+    train(ref, cfg, tmp_path / "run", progress=False)
+    p = load_predictor(str(tmp_path / "run"), input_size=56)
+    assert p.info["head"] == "lite_fpn" and p.info["pretrained"] is False
+    img = np.zeros((1, 120, 160, 3), np.uint8)
+    out = p.predict(img)
+    assert out.shape == (1, 120, 160) and np.all(np.isfinite(out))

@@ -13,6 +13,8 @@ SCHEMA = "orchardgen.train/1"
 class TrainConfig:
     init: str = "tiny"
     max_depth: int = 20
+    head: str = "dpt"
+    lite_fpn_width: int = 64
     size: int = 266
     target: str = "trunk"
     depth_range: tuple = (0.05, 20.0)
@@ -57,6 +59,8 @@ def load(path) -> TrainConfig:
         da.fail("size", f"must be a multiple of 14 (the DINOv2 patch), got {size}")
     cfg = TrainConfig(
         init=m.str("init", d.init), max_depth=m.int("max_depth", d.max_depth, lo=1, hi=1000),
+        head=m.str("head", d.head, choices=("dpt", "lite_fpn")),
+        lite_fpn_width=m.int("lite_fpn_width", d.lite_fpn_width, lo=8, hi=1024),
         size=size, target=da.str("target", d.target, choices=("trunk", "tree", "spur")),
         depth_range=tuple(da.floats("depth_range", list(d.depth_range), n=2, lo=0)),
         batch_size=da.int("batch_size", d.batch_size, lo=1), workers=da.int("workers", d.workers, lo=0, hi=64),

@@ -66,15 +66,23 @@ def build_model(source: str, seed: int = 0, max_depth: int = 20):
     if d is None:
         raise InputError(f"--weights: {source}: not a Hugging Face model directory or a training run"
                          " (no config.json with model weights)")
-    try:
-        m = use_fused_attention(DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"--weights: {d}: cannot load the model: {str(exc).splitlines()[0]}") from None
     info = {"source": str(d.resolve()), "pretrained": True}
     meta = d / "orchardgen.json"
     if meta.is_file():
         info.update(json.loads(meta.read_text()).get("model_info", {}))
-    return m, info
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()
+    try:
+        if info.get("head") == "lite_fpn":
+            from orchardgen.train import litefpn
+
+            m = litefpn.load(d, int(info.get("lite_fpn_width", 64)))
+        else:
+            m = DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise InputError(f"--weights: {d}: cannot load the model: {str(exc).splitlines()[0]}") from None
+    return use_fused_attention(m), info
 
 
 def lower_bound_size(h: int, w: int, size: int, multiple: int = 14) -> tuple[int, int]:

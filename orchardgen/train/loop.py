@@ -53,8 +53,9 @@ def apply_lora(model, rank: int, alpha: int):
     names = {n.rsplit(".", 1)[-1] for n, _ in model.named_modules()}
     targets = [t for t in ("q_proj", "k_proj", "v_proj") if t in names] or [t for t in ("query", "key", "value")
                                                                            if t in names]
+    keep = [m for m in ("neck", "head") if hasattr(model, m)]
     cfg = LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets, lora_dropout=0.0, bias="none",
-                     modules_to_save=["neck", "head"])
+                     modules_to_save=keep)
     return get_peft_model(model, cfg)
 
 
@@ -68,6 +69,11 @@ def make_model(cfg: TrainConfig, weights: str | None):
     model, info = build_model(weights or cfg.init, seed=cfg.seed, max_depth=cfg.max_depth)
     if getattr(model.config, "depth_estimation_type", "metric") != "metric":
         model.config.depth_estimation_type = "metric"
+    if cfg.head == "lite_fpn" and info.get("head") != "lite_fpn":
+        from orchardgen.train.litefpn import LiteFPNDepth
+
+        model = LiteFPNDepth(model, cfg.lite_fpn_width)
+        info = {**info, "head": "lite_fpn", "lite_fpn_width": cfg.lite_fpn_width}
     if cfg.lora:
         model = apply_lora(model, cfg.lora_rank, cfg.lora_alpha)
     return model, info
@@ -164,9 +170,16 @@ def save_best(run: Path, model, info: dict, cfg: TrainConfig, epoch: int, metric
     tmp = run / ".tmp-best"
     shutil.rmtree(tmp, ignore_errors=True)
     m = plain_model(model)
-    m.save_pretrained(str(tmp), safe_serialization=True)
+    from orchardgen.train.litefpn import LiteFPNDepth, save as save_lite
+
+    if isinstance(m, LiteFPNDepth):
+        tmp.mkdir(parents=True)
+        save_lite(m, tmp)
+    else:
+        m.save_pretrained(str(tmp), safe_serialization=True)
     model_info = {**info, "fine_tuned": True, "epoch": epoch, "lora": cfg.lora, "target": cfg.target,
-                  "box_mode": cfg.box_mode}
+                  "box_mode": cfg.box_mode, "head": cfg.head,
+                  **({"lite_fpn_width": cfg.lite_fpn_width} if cfg.head == "lite_fpn" else {})}
     (tmp / "orchardgen.json").write_text(json.dumps({"model_info": model_info, "val": metrics}, indent=1))
     _swap_dir(tmp, run / "best")
 
