@@ -258,3 +258,72 @@ def test_lite_fpn_run_saves_and_loads(ref, tmp_path):
     img = np.zeros((1, 120, 160, 3), np.uint8)
     out = p.predict(img)
     assert out.shape == (1, 120, 160) and np.all(np.isfinite(out))
+
+
+def _official_layout(hf_sd, layers):
+    """An official-format state dict written from a transformers model, by the official repository's
+    naming (the test's own statement of that layout)."""
+    sd = {"pretrained.cls_token": hf_sd["backbone.embeddings.cls_token"],
+          "pretrained.mask_token": hf_sd["backbone.embeddings.mask_token"],
+          "pretrained.pos_embed": hf_sd["backbone.embeddings.position_embeddings"],
+          "pretrained.patch_embed.proj.weight": hf_sd["backbone.embeddings.patch_embeddings.projection.weight"],
+          "pretrained.patch_embed.proj.bias": hf_sd["backbone.embeddings.patch_embeddings.projection.bias"],
+          "pretrained.norm.weight": hf_sd["backbone.layernorm.weight"],
+          "pretrained.norm.bias": hf_sd["backbone.layernorm.bias"]}
+    for i in range(layers):
+        L = f"backbone.encoder.layer.{i}."
+        B = f"pretrained.blocks.{i}."
+        for w in ("weight", "bias"):
+            sd[B + f"attn.qkv.{w}"] = torch.cat([hf_sd[L + f"attention.{n}_proj.{w}"] for n in "qkv"])
+            sd[B + f"attn.proj.{w}"] = hf_sd[L + f"attention.o_proj.{w}"]
+            for n in ("norm1", "norm2", "mlp.fc1", "mlp.fc2"):
+                sd[B + f"{n}.{w}"] = hf_sd[L + f"{n}.{w}"]
+        sd[B + "ls1.gamma"] = hf_sd[L + "layer_scale1.lambda1"]
+        sd[B + "ls2.gamma"] = hf_sd[L + "layer_scale2.lambda1"]
+    for i in range(4):
+        for w in ("weight", "bias"):
+            sd[f"depth_head.projects.{i}.{w}"] = hf_sd[f"neck.reassemble_stage.layers.{i}.projection.{w}"]
+            if i != 2:
+                sd[f"depth_head.resize_layers.{i}.{w}"] = hf_sd[f"neck.reassemble_stage.layers.{i}.resize.{w}"]
+        sd[f"depth_head.scratch.layer{i + 1}_rn.weight"] = hf_sd[f"neck.convs.{i}.weight"]
+        F_ = f"neck.fusion_stage.layers.{3 - i}."
+        R = f"depth_head.scratch.refinenet{i + 1}."
+        for k, v in hf_sd.items():
+            if k.startswith(F_):
+                rest = k[len(F_):].replace("projection", "out_conv").replace("residual_layer", "resConfUnit") \
+                    .replace("convolution", "conv")
+                sd[R + rest] = v
+    for a, b in (("output_conv1", "conv1"), ("output_conv2.0", "conv2"), ("output_conv2.2", "conv3")):
+        for w in ("weight", "bias"):
+            sd[f"depth_head.scratch.{a}.{w}"] = hf_sd[f"head.{b}.{w}"]
+    return sd
+
+
+def test_official_pth_checkpoints(tmp_path):
+    from orchardgen.errors import InputError
+    from orchardgen.train.da2 import build_model
+    from orchardgen.train.official import load_pth
+
+    ref_model, _ = build_model("tiny", seed=3)
+    sd = _official_layout(ref_model.state_dict(), layers=4)
+    metric = tmp_path / "depth_anything_v2_metric_hypersim_tiny.pth"
+    torch.save(sd, metric)
+    m, info = build_model(str(metric))
+    assert info["checkpoint_kind"] == "metric" and info["pretrained"] is True
+    x = torch.randn(1, 3, 56, 84)
+    ref_model.eval()
+    m.eval()
+    with torch.no_grad():
+        assert torch.allclose(m(pixel_values=x).predicted_depth, ref_model(pixel_values=x).predicted_depth, atol=1e-5)
+    # From a relative checkpoint only the encoder is loaded.
+    rel = tmp_path / "depth_anything_v2_tiny.pth"
+    torch.save(sd, rel)
+    r, info = load_pth(rel)
+    assert info["checkpoint_kind"] == "relative" and "encoder only" in info["loaded"]
+    rs, ms = r.state_dict(), ref_model.state_dict()
+    assert all(torch.equal(rs[k], ms[k]) for k in ms if k.startswith("backbone."))
+    assert not torch.equal(rs["head.conv3.weight"], ms["head.conv3.weight"])
+    bad = tmp_path / "other.pth"
+    torch.save({"weight": torch.zeros(3)}, bad)
+    with pytest.raises(InputError, match="not an official Depth Anything V2 checkpoint"):
+        build_model(str(bad))

@@ -3,7 +3,8 @@ predictor adapter used by ``orchardgen tile`` and ``orchardgen predict``.
 
 Model sources: ``da2-tiny`` (a small random configuration for tests and demos: *not pretrained*, and
 reported as such), a local Hugging Face model directory (``config.json`` + safetensors, loaded with
-``local_files_only=True``), or a directory holding one (a training run's ``best/``).
+``local_files_only=True``), a directory holding one (a training run's ``best/``), or an official ``.pth``
+checkpoint (:mod:`orchardgen.train.official`).
 """
 
 from __future__ import annotations
@@ -62,6 +63,11 @@ def build_model(source: str, seed: int = 0, max_depth: int = 20):
     p = Path(source)
     if not p.exists():
         raise InputError(f"--weights: {source}: no such file or directory")
+    if p.is_file() and p.suffix.lower() in (".pth", ".pt"):
+        from orchardgen.train.official import load_pth
+
+        m, info = load_pth(p, max_depth=None)
+        return use_fused_attention(m), info
     d = _hf_dir(p) if p.is_dir() else None
     if d is None:
         raise InputError(f"--weights: {source}: not a Hugging Face model directory or a training run"
