@@ -254,3 +254,37 @@ def test_submit_local_executor_and_sbatch(ref, tmp_path):
     text = script.read_text()
     assert "#SBATCH --array=0-3" in text and "#SBATCH --cpus-per-task=8" in text and "--num-tasks 4" in text
     assert "#SBATCH --partition=cpu" in text and "#SBATCH --time=120" in text
+
+
+def test_failed_task_is_recorded_skipped_and_retried(ref, tmp_path, monkeypatch):
+    """A render that crashes is recorded in DATA/status/, the other tasks go on, a rerun skips it and
+    --retry-failed renders it."""
+    from orchardgen.dataset import build as builds
+    from orchardgen.scene.run import RenderFailed
+
+    out = tmp_path / "data"
+    shutil.copytree(ref, out)
+    plan = json.loads((out / "plan.json").read_text())
+    victim = plan["tasks"][1]
+    (out / "dataset.json").unlink()
+    for p in (out / "sidecars" / f"{victim['task_id']}.json",):
+        p.unlink()
+    real = builds.run_job
+
+    def crash(job, path, *a, **kw):
+        if victim["task_id"] in str(path.parent):
+            raise RenderFailed("render worker exited with status -11 (simulated crash)")
+        return real(job, path, *a, **kw)
+
+    monkeypatch.setattr(builds, "run_job", crash)
+    r = builds.build(RECIPE, out)
+    assert r["failed"] == 1 and r["skipped"] == 5 and not r["all_done"]
+    rec = json.loads((out / "status" / f"{victim['task_id']}.failed.json").read_text())
+    assert "simulated crash" in rec["error"]
+    st = builds.status(out)
+    assert st["failed"] == [victim["task_id"]] and not st["missing"]
+    assert builds.build(RECIPE, out)["failed_before"] == 1  # not rerun by default
+    monkeypatch.setattr(builds, "run_job", real)
+    r = builds.build(RECIPE, out, retry_failed=True)
+    assert r["ran"] == 1 and r["all_done"] and not (out / "status" / f"{victim['task_id']}.failed.json").exists()
+    assert _shard_table(out) == _shard_table(ref)
