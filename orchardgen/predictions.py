@@ -80,6 +80,9 @@ class Writer:
                     w.write_table(pa.Table.from_pylist([{"frame_id": fid, "width": a.shape[1], "height": a.shape[0],
                                                          "pred": a.tobytes()}], schema=ARROW_SCHEMA))
                     n += 1
+        if n == 0:  # no frame of this shard has a prediction: no file
+            out.unlink()
+            return 0
         self.files.append({"task_id": task_id, "path": out.name, "rows": n})
         return n
 
@@ -180,17 +183,18 @@ def import_dir(data_dir, name: str, from_dir, pattern: str, kind: str = "metric"
     writer = Writer(data_dir, name, kind, {"import": str(src.resolve()), "pattern": pattern, "scale": scale})
     used, missing = set(), []
     for entry in ds.shards:
-        rows = []
-        for row in ds.frames(split=entry["split"], tree=entry["tree_id"], camera_set=entry["camera_set"],
-                             material=entry["material"], columns=list(_FIELDS) + ["width", "height"], decode=False):
-            p = src / pattern.format(**{k: row[k] for k in _FIELDS})
-            if not p.is_file():
-                missing.append(row["frame_id"])
-                continue
-            used.add(p.resolve())
-            rows.append((row["frame_id"], resize_to(read_prediction_file(p, scale), row["width"], row["height"])))
-        if rows:
-            writer.write_task(entry["task_id"], rows)
+        def rows(entry=entry):  # one frame in memory at a time
+            for row in ds.frames(split=entry["split"], tree=entry["tree_id"], camera_set=entry["camera_set"],
+                                 material=entry["material"], columns=list(_FIELDS) + ["width", "height"],
+                                 decode=False):
+                p = src / pattern.format(**{k: row[k] for k in _FIELDS})
+                if not p.is_file():
+                    missing.append(row["frame_id"])
+                    continue
+                used.add(p.resolve())
+                yield row["frame_id"], resize_to(read_prediction_file(p, scale), row["width"], row["height"])
+
+        writer.write_task(entry["task_id"], rows())
     glob_pattern = re.sub(r"\{[^}]*\}", "*", pattern)
     extra = sorted(str(Path(p).relative_to(src)) for p in globlib.glob(str(src / glob_pattern))
                    if Path(p).resolve() not in used)

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from orchardgen.calib import data as cdata
-from orchardgen.calib.fit import FitSpec, _map, _SSE, entries_for, fit_values
+from orchardgen.calib.fit import FitSpec, map_shards, SquaredError, entries_for, fit_values
 from orchardgen.calib.lsq import Accumulator
 from orchardgen.errors import InputError
 from orchardgen.predictions import PredictionSet
@@ -117,7 +117,7 @@ def strategies(trunk: Accumulator, box: Accumulator, shots: dict, lambdas) -> di
 def _pass2(args):
     data_dir, pred_name, entry, spec, strat, camera_sets = args
     ps = PredictionSet(data_dir, pred_name)
-    out = {k: _SSE() for k in strat}
+    out = {k: SquaredError() for k in strat}
     fallback = 0
     for f in cdata.iter_pairs(data_dir, ps, [entry]):
         if camera_sets and f.camera_set not in camera_sets:
@@ -149,7 +149,7 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
     if not train or not val:
         raise InputError(f"{data_dir}: the anchor sweep needs train and validation shards"
                          + (f" in camera sets {', '.join(camera_sets)}" if camera_sets else ""))
-    p1 = _map(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs)
+    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs)
     trunk = Accumulator.sum(p[0] for p in p1)
     box = Accumulator.sum(p[1] for p in p1)
     shots = {}
@@ -161,8 +161,8 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
     if box.w == 0:
         raise InputError(f"--pred {pred_name}: no train frame shows the box (use camera sets with box = true)")
     strat = strategies(trunk, box, shots, lambdas)
-    p2 = _map(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs)
-    res = {k: _SSE() for k in strat}
+    p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs)
+    res = {k: SquaredError() for k in strat}
     fallback = 0
     for part, fb in p2:
         fallback += fb

@@ -6,7 +6,7 @@ import numpy as np
 
 from orchardgen import metrics
 from orchardgen.calib import data as cdata
-from orchardgen.calib.fit import _map, entries_for
+from orchardgen.calib.fit import map_shards, entries_for
 from orchardgen.errors import InputError
 from orchardgen.predictions import PredictionSet
 
@@ -52,7 +52,7 @@ def evaluate(data_dir, pred_name: str, mask: str = "trunk", depth_range=(0.01, 2
     if not entries:
         raise InputError(f"{data_dir}: no shards in split {split!r}")
     have, missing = cdata.missing_count(data_dir, ps, entries)
-    parts = _map(_pass, [(str(data_dir), pred_name, e, mask, lo, hi) for e in entries], jobs)
+    parts = map_shards(_pass, [(str(data_dir), pred_name, e, mask, lo, hi) for e in entries], jobs)
     acc = metrics.MetricAccumulator()
     for p in parts:
         acc.merge(p[0])

@@ -48,7 +48,7 @@ def fit_values(f: cdata.FramePair, spec: FitSpec, kind: str):
     return x[ok], y[ok], float(np.std(gt.astype(np.float64)))
 
 
-def _map(fn, items, jobs: int):
+def map_shards(fn, items, jobs: int):
     if jobs <= 1 or len(items) <= 1:
         return [fn(i) for i in items]
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
@@ -77,7 +77,7 @@ def _pass1(args):
     return out
 
 
-class _SSE:
+class SquaredError:
     """Sum of squared metre errors and pixel count."""
 
     __slots__ = ("sse", "n", "invalid")
@@ -92,7 +92,7 @@ class _SSE:
         self.sse += float(e @ e)
         self.n += int(e.size)
 
-    def merge(self, o: "_SSE"):
+    def merge(self, o: "SquaredError"):
         self.sse += o.sse
         self.n += o.n
         self.invalid += o.invalid
@@ -114,17 +114,17 @@ def _pass2(args):
         pred, gt = f.pred[m], f.gt[m].astype(np.float64)
         s = f.split
         if g is not None:
-            out["global"].setdefault(s, _SSE()).add(cdata.calibrated_depth(pred, *g, spec.space, ps.kind), gt)
+            out["global"].setdefault(s, SquaredError()).add(cdata.calibrated_depth(pred, *g, spec.space, ps.kind), gt)
         if f.shot_key in shots:
             cal = cdata.calibrated_depth(pred, *shots[f.shot_key], spec.space, ps.kind)
-            out["per_shot"].setdefault(s, _SSE()).add(cal, gt)
-            out["per_shot_keys"].setdefault((f.shot_key, s), _SSE()).add(cal, gt)
+            out["per_shot"].setdefault(s, SquaredError()).add(cal, gt)
+            out["per_shot_keys"].setdefault((f.shot_key, s), SquaredError()).add(cal, gt)
         if f.tree_id in trees:
-            out["per_tree"].setdefault(f.tree_id, _SSE()).add(
+            out["per_tree"].setdefault(f.tree_id, SquaredError()).add(
                 cdata.calibrated_depth(pred, *trees[f.tree_id], spec.space, ps.kind), gt)
         if ps.kind == "metric":
             p = pred.astype(np.float64)
-            out["uncal"].setdefault(s, _SSE()).add(np.where(p > 0, p, np.nan), gt)
+            out["uncal"].setdefault(s, SquaredError()).add(np.where(p > 0, p, np.nan), gt)
     return out
 
 
@@ -163,7 +163,7 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
     if not any(e["split"] == spec.train_split for e in entries):
         raise InputError(f"{data_dir}: no shards in the train split {spec.train_split!r}")
     have, missing = cdata.missing_count(data_dir, ps, entries)
-    p1 = _map(_pass1, [(str(data_dir), pred_name, e, spec) for e in entries], jobs)
+    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec) for e in entries], jobs)
     glob = Accumulator.sum(p["global"] for p in p1)
     shots = _merge_dicts(p1, "per_shot")
     trees = _merge_dicts(p1, "per_tree")
@@ -175,7 +175,7 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
     shot_fits = {k: f for k, a in shots.items() if (f := _try_fit(a)) is not None}
     tree_fits = {k: f for k, a in trees.items() if (f := _try_fit(a)) is not None}
     fits = {"global": g, "per_shot": shot_fits, "per_tree": tree_fits}
-    p2 = _map(_pass2, [(str(data_dir), pred_name, e, spec, fits) for e in entries], jobs)
+    p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, fits) for e in entries], jobs)
     gl, ps_, psk, pt, un = (_merge_dicts(p2, k) for k in ("global", "per_shot", "per_shot_keys", "per_tree", "uncal"))
 
     def rm(d, split):

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from orchardgen.calib import data as cdata
-from orchardgen.calib.fit import _map, entries_for
+from orchardgen.calib.fit import map_shards, entries_for
 from orchardgen.errors import InputError
 from orchardgen.predictions import PredictionSet
 
@@ -172,7 +172,7 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
     val = entries_for(data_dir, {val_split})
     if not train or not val:
         raise InputError(f"{data_dir}: the sweep needs shards in both the {train_split!r} and {val_split!r} splits")
-    parts = _map(_train_pass, [(str(data_dir), pred_name, e, mask, grid) for e in train], jobs)
+    parts = map_shards(_train_pass, [(str(data_dir), pred_name, e, mask, grid) for e in train], jobs)
     stats = np.array([s for p in parts for s in p[0]])  # (F, E, W, S, 6)
     stds = np.array([s for p in parts for s in p[1]])  # (F, E)
     if stats.size == 0:
@@ -203,7 +203,7 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
     alphas = np.array([k[0] for k in keys])
     betas = np.array([k[1] for k in keys])
     spaces = np.array([k[2] for k in keys])
-    vparts = _map(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric")
+    vparts = map_shards(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric")
                               for e in val], jobs)
     usse = sum(p[0] for p in vparts)
     un = sum(p[1] for p in vparts)
