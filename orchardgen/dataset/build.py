@@ -14,6 +14,7 @@ import fcntl
 import json
 import logging
 import os
+import queue
 import shutil
 import sys
 import time
@@ -147,7 +148,7 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
           retry_failed: bool = False, threads: int | None = None, device: str | None = None,
           gpu_mode: str = "per-task") -> dict:
     """Run this array task's share of the plan. Returns counts; finalizes when every task is done."""
-    recipe, plan = prepare(recipe_path, data_dir)
+    _, plan = prepare(recipe_path, data_dir)
     data = Path(data_dir)
     mine = plans.select(plan["tasks"], task_index, num_tasks)
     todo, skipped, failed_before = [], 0, []
@@ -167,8 +168,6 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
     done_frames = [0]
     started = time.perf_counter()
     results = {"done": 0, "failed": 0, "busy": 0}
-    import queue
-
     slots: queue.Queue = queue.Queue()
     for env in gpu_slots(jobs_n, gpu_mode):
         slots.put(env)
