@@ -59,7 +59,6 @@ def test_box_modes_by_hand():
         assert float(losses.box_loss(pred, gt, t, b, none, mode)) == pytest.approx(T, rel=1e-6)
 
 
-pytestmark_data = pytest.mark.blender
 
 
 def _cfg(**over):

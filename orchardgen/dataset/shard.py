@@ -20,8 +20,10 @@ tree_to_world   list<float64>         16 values
 box_present     bool
 box_to_world    list<float64>         16 values, or null
 seed            int64                 the task's seed
-camera_model    string                ``pinhole``
-depth_kind      string                ``planar``
+camera_model    string                ``pinhole`` or ``fisheye_equidistant|equisolid|polynomial``
+depth_kind      string                ``planar`` (pinhole: z along the axis) or ``range`` (fisheye: along the ray)
+camera_params   string                JSON of the lens (pinhole: lens, sensor, shift; fisheye: the
+                                      :class:`orchardgen.fisheye.FisheyeLens` fields); absent in /1 shards
 meta_json       string                the frame's full metadata (lighting, lens, versions; no timings)
 =============== ===================== ==========================================================
 
@@ -41,7 +43,7 @@ import pyarrow.parquet as pq
 
 from orchardgen import atomic, frames
 
-SHARD_SCHEMA = "orchardgen.shard/1"
+SHARD_SCHEMA = "orchardgen.shard/2"  # /2 added camera_params; /1 shards read the same
 SIDECAR_SCHEMA = "orchardgen.sidecar/1"
 ROW_GROUP_ROWS = 4
 
@@ -52,7 +54,8 @@ ARROW_SCHEMA = pa.schema([
     ("rgb_png", pa.binary()), ("depth", pa.binary()), ("labels_png", pa.binary()),
     ("K", pa.list_(pa.float64())), ("cam2world", pa.list_(pa.float64())), ("tree_to_world", pa.list_(pa.float64())),
     ("box_present", pa.bool_()), ("box_to_world", pa.list_(pa.float64())), ("seed", pa.int64()),
-    ("camera_model", pa.string()), ("depth_kind", pa.string()), ("meta_json", pa.string()),
+    ("camera_model", pa.string()), ("depth_kind", pa.string()), ("camera_params", pa.string()),
+    ("meta_json", pa.string()),
 ])
 #: Already-compressed PNG bytes are stored as they are; everything else zstd.
 COMPRESSION = {name: ("NONE" if name in ("rgb_png", "labels_png") else "ZSTD") for name in ARROW_SCHEMA.names}
@@ -80,7 +83,9 @@ def frame_row(directory, frame_id: str, split: str) -> dict:
         "box_present": bool(meta["box_present"]),
         "box_to_world": None if meta["box_to_world"] is None else _flat(meta["box_to_world"]),
         "seed": int(meta["seed"]), "camera_model": meta.get("camera_model", "pinhole"),
-        "depth_kind": meta.get("depth_kind", "planar"), "meta_json": json.dumps(meta, sort_keys=True),
+        "depth_kind": meta.get("depth_kind", "planar"),
+        "camera_params": json.dumps(meta.get("camera_params") or meta.get("lens"), sort_keys=True),
+        "meta_json": json.dumps(meta, sort_keys=True),
     }
 
 
@@ -195,7 +200,7 @@ def rows_of_batch(batch: pa.RecordBatch):
 def decode_row(row: dict) -> dict:
     """A shard row (dict of Python values; binary values as bytes or buffers) → frame with numpy arrays."""
     h, w = int(row["height"]), int(row["width"])
-    out = {k: v for k, v in row.items() if k not in ("rgb_png", "depth", "labels_png", "meta_json")}
+    out = {k: v for k, v in row.items() if k not in ("rgb_png", "depth", "labels_png", "meta_json", "camera_params")}
     if row.get("rgb_png") is not None:
         out["rgb"] = frames.decode_png(row["rgb_png"], rgb=True)
     if row.get("depth") is not None:
@@ -207,6 +212,10 @@ def decode_row(row: dict) -> dict:
             out[k] = None if row[k] is None else np.asarray(row[k], dtype=np.float64).reshape(shape)
     if row.get("meta_json") is not None:
         out["meta"] = json.loads(row["meta_json"])
+    if row.get("camera_params") is not None:
+        out["camera_params"] = json.loads(row["camera_params"])
+    out.setdefault("camera_model", "pinhole")
+    out.setdefault("depth_kind", "planar")
     return out
 
 

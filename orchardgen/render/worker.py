@@ -53,7 +53,8 @@ def _object_mesh(obj: dict, segments: int) -> tuple[np.ndarray, np.ndarray]:
                            segments)
         return m.vertices, m.faces
     if "sphere" in obj:
-        return geometry.sphere(obj["sphere"]["center"], obj["sphere"]["radius"])
+        sp = obj["sphere"]
+        return geometry.sphere(sp["center"], sp["radius"], sp.get("rings", 48), sp.get("segments", 96))
     if "box" in obj:
         return geometry.box(obj["box"])
     raise ValueError(f"object {obj.get('name')!r} has no geometry")
@@ -167,8 +168,21 @@ def build_scene(bpy, job: dict):
     return scene, cam, box
 
 
-def set_camera(scene, cam, lens: dict, cam2world_cv) -> None:
+def set_camera(scene, cam, lens: dict, cam2world_cv, fish: dict | None = None) -> None:
+    from orchardgen.fisheye import CYCLES_TYPES
+
     d = cam.data
+    if fish is None:
+        d.type = "PERSP"
+    else:
+        d.type = "PANO"
+        d.panorama_type = CYCLES_TYPES[fish["model"]]
+        d.fisheye_fov = fish["fov"]
+        d.fisheye_lens = fish["lens_mm"]
+        for i, k in enumerate(fish["k"]):
+            setattr(d, f"fisheye_polynomial_k{i}", k)
+        lens = {**lens, "sensor_width_mm": fish["sensor_width_mm"], "sensor_height_mm": fish["sensor_height_mm"],
+                "sensor_fit": fish["sensor_fit"], "shift_x": 0.0, "shift_y": 0.0}
     d.lens = lens["lens_mm"]
     d.sensor_width = lens["sensor_width_mm"]
     d.sensor_height = lens["sensor_height_mm"]
@@ -188,6 +202,15 @@ def camera_from_bpy(scene, cam) -> tuple[np.ndarray, np.ndarray, camera.Lens]:
                        height=r.resolution_y * r.resolution_percentage // 100, shift_x=d.shift_x, shift_y=d.shift_y,
                        pixel_aspect=r.pixel_aspect_y / r.pixel_aspect_x)
     mw = np.array([list(row) for row in cam.matrix_world], dtype=np.float64)
+    if d.type == "PANO":
+        from orchardgen import fisheye
+
+        model = {v: k for k, v in fisheye.CYCLES_TYPES.items()}[d.panorama_type]
+        fish = fisheye.FisheyeLens(model, lens.width, lens.height, d.fisheye_fov, lens_mm=d.fisheye_lens,
+                                   sensor_width_mm=d.sensor_width, sensor_height_mm=d.sensor_height,
+                                   sensor_fit=d.sensor_fit,
+                                   k=tuple(getattr(d, f"fisheye_polynomial_k{i}") for i in range(5)))
+        return fisheye.linear_K(fish), mw @ camera.FLIP, fish
     return camera.intrinsics(lens), mw @ camera.FLIP, lens
 
 
@@ -228,7 +251,7 @@ def run(job: dict) -> None:
                 print(f"PROGRESS {i + 1} {total} {fr['frame_id']} 0.000", flush=True)
                 continue
             t_frame = time.perf_counter()
-            set_camera(scene, cam, fr["lens"], fr["cam2world"])
+            set_camera(scene, cam, fr["lens"], fr["cam2world"], fr.get("fisheye"))
             if box is not None:
                 present = fr["box_to_world"] is not None
                 box.hide_render = not present
@@ -252,6 +275,7 @@ def run(job: dict) -> None:
                 "cam2world": cam2world.tolist(),
                 "box_to_world": fr["box_to_world"],
                 "lens": lens.to_dict(),
+                "camera_params": lens.to_dict(),
                 "conventions": job["conventions"],
                 "render": {**job["settings"], "device": job["device_info"]["device"],
                            "device_info": job["device_info"]},

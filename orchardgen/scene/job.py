@@ -143,6 +143,22 @@ def box_to_world(recipe: SceneRecipe, K: np.ndarray, cam2world: np.ndarray, widt
     return cam2world @ _translate([x, y, z_face + b.size[2] / 2.0])
 
 
+def fisheye_box_to_world(recipe: SceneRecipe, lens, cam2world: np.ndarray) -> np.ndarray:
+    """The box anchor for a fisheye frame: its face ``distance`` metres along the ray through
+    ``frame_position``, facing the camera."""
+    from orchardgen import fisheye
+
+    b = recipe.box
+    px = np.array([[b.frame_position[0] * (lens.width - 1), b.frame_position[1] * (lens.height - 1)]])
+    rays, ok = fisheye.unproject(lens, px)
+    if not ok[0]:
+        raise InputError(f"box.frame_position: {list(b.frame_position)} lies outside the fisheye's field of view")
+    m = np.eye(4)
+    m[:3, :3] = fisheye.look_along(rays[0])
+    m[:3, 3] = rays[0] * (b.distance + b.size[2] / 2.0)
+    return cam2world @ m
+
+
 def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed: int, samples: int,
           gt_only: bool = False, material: str | None = None, texture_dir=None, denoise: str | None = None,
           threads: int | None = None, extra_objects: list[dict] | None = None, device: str | None = None) -> dict:
@@ -188,11 +204,15 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
     }
     frames = []
     for v in expand(cs, seed):
-        K = camera.intrinsics(v.lens)
-        box = box_to_world(recipe, K, v.cam2world, v.lens.width, v.lens.height) if v.box else None
+        if v.fisheye is None:
+            K = camera.intrinsics(v.lens)
+            box = box_to_world(recipe, K, v.cam2world, v.lens.width, v.lens.height) if v.box else None
+        else:
+            box = fisheye_box_to_world(recipe, v.fisheye, v.cam2world) if v.box else None
         frames.append({
             "frame_id": v.frame_id(prefix),
             "lens": v.lens.to_dict(),
+            "fisheye": None if v.fisheye is None else v.fisheye.to_dict(),
             "cam2world": v.cam2world.tolist(),
             "box_to_world": None if box is None else box.tolist(),
             "meta": {
@@ -200,7 +220,8 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
                 "camera_set": cs.name, "shot": v.shot, "view": v.view, "group_id": v.group_id(prefix),
                 "width": v.lens.width, "height": v.lens.height, "tree_to_world": t2w.tolist(),
                 "box_present": v.box, "box_size": list(recipe.box.size) if v.box else None, "seed": seed,
-                "camera_model": "pinhole", "depth_kind": "planar",
+                "camera_model": "pinhole" if v.fisheye is None else v.fisheye.model,
+                "depth_kind": "planar" if v.fisheye is None else "range",
             },
         })
     return {

@@ -40,6 +40,11 @@ class Intrinsics:
     sensor_height_mm: float = 24.0
     sensor_fit: str = "AUTO"
     shift: tuple[float, float] = (0.0, 0.0)
+    model: str = "pinhole"  # pinhole | fisheye_equidistant | fisheye_equisolid | fisheye_polynomial
+    fov_deg: float = 180.0  # fisheye field of view
+    fisheye_lens_mm: float = 10.0  # equisolid focal length
+    polynomial: tuple = (0.0, -0.05, 0.0, 0.0, 0.0)  # Cycles' k0..k4 (θ = −Σ k_i r^i, r in mm)
+    opencv_fisheye: tuple = ()  # (fx, fy, cx, cy, k1, k2, k3, k4): converted to the polynomial
 
 
 @dataclass(frozen=True)
@@ -146,13 +151,30 @@ class SceneRecipe:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
+CAMERA_MODELS = ("pinhole", "fisheye_equidistant", "fisheye_equisolid", "fisheye_polynomial")
+
+
 def _intrinsics(t: Table, base: Intrinsics) -> Intrinsics:
+    opencv = base.opencv_fisheye
+    if t.has("opencv_fisheye"):
+        o = t.sub("opencv_fisheye")
+        opencv = (o.float("fx", lo=0, lo_open=True), o.float("fy", lo=0, lo_open=True), o.float("cx"), o.float("cy"),
+                  *o.floats("k", n=4))
+    model = t.str("model", "fisheye_polynomial" if t.has("opencv_fisheye") else base.model, choices=CAMERA_MODELS)
+    if opencv and model != "fisheye_polynomial":
+        t.fail("model", "opencv_fisheye calibrations become the fisheye_polynomial model")
+    shift = tuple(t.floats("shift", list(base.shift), n=2, lo=-2, hi=2))
+    if model != "pinhole" and any(shift):
+        t.fail("shift", "fisheye cameras are centred: a principal-point shift needs the pinhole model")
     return Intrinsics(
         lens_mm=t.float("lens_mm", base.lens_mm, lo=0, lo_open=True),
         sensor_width_mm=t.float("sensor_width_mm", base.sensor_width_mm, lo=0, lo_open=True),
         sensor_height_mm=t.float("sensor_height_mm", base.sensor_height_mm, lo=0, lo_open=True),
         sensor_fit=t.str("sensor_fit", base.sensor_fit, choices=("AUTO", "HORIZONTAL", "VERTICAL")),
-        shift=tuple(t.floats("shift", list(base.shift), n=2, lo=-2, hi=2)),
+        shift=shift, model=model,
+        fov_deg=t.float("fov_deg", base.fov_deg, lo=1, hi=360),
+        fisheye_lens_mm=t.float("fisheye_lens_mm", base.fisheye_lens_mm, lo=0, lo_open=True),
+        polynomial=tuple(t.floats("polynomial", list(base.polynomial), n=5)), opencv_fisheye=opencv,
     )
 
 

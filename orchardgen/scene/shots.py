@@ -39,6 +39,7 @@ class View:
     cam2world: np.ndarray  # OpenCV camera-to-world, 4×4
     lens: Lens
     box: bool
+    fisheye: object = None  # orchardgen.fisheye.FisheyeLens for fisheye camera sets
 
     def frame_id(self, prefix: str) -> str:
         return f"{prefix}.{self.camera_set}.{self.shot:04d}.{self.view}"
@@ -97,6 +98,7 @@ def expand(cs: CameraSet, seed: int) -> list[View]:
     i = cs.intrinsics
     lens = Lens(lens_mm=i.lens_mm, sensor_width_mm=i.sensor_width_mm, sensor_height_mm=i.sensor_height_mm,
                 sensor_fit=i.sensor_fit, width=W, height=H, shift_x=i.shift[0], shift_y=i.shift[1])
+    fish = fisheye_lens(cs) if i.model != "pinhole" else None
     views: list[View] = []
     shot = 0
     group = -1
@@ -121,6 +123,24 @@ def expand(cs: CameraSet, seed: int) -> list[View]:
                 m = rig.copy()
                 m[:3, 3] += right * side * g.stereo_baseline
                 views.append(View(camera_set=cs.name, shot=shot, view=name, group=group, cam2world=m, lens=lens,
-                                  box=cs.box))
+                                  box=cs.box, fisheye=fish))
             shot += 1
     return views
+
+
+def fisheye_lens(cs: CameraSet):
+    """The fisheye lens of a camera set (OpenCV calibrations converted to Cycles' polynomial)."""
+    import math
+
+    from orchardgen import fisheye
+
+    i = cs.intrinsics
+    W, H = cs.resolution
+    if i.opencv_fisheye:
+        fx, fy, cx, cy, *k = i.opencv_fisheye
+        lens, _ = fisheye.from_opencv(fx, fy, cx, cy, k, W, H, i.fov_deg, i.sensor_width_mm,
+                                      where=f"camera_sets.{cs.name}.intrinsics.opencv_fisheye")
+        return lens
+    return fisheye.FisheyeLens(i.model, W, H, math.radians(i.fov_deg), lens_mm=i.fisheye_lens_mm,
+                               sensor_width_mm=i.sensor_width_mm, sensor_height_mm=i.sensor_height_mm,
+                               sensor_fit=i.sensor_fit, k=tuple(i.polynomial))
