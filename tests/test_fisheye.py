@@ -2,6 +2,7 @@
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -160,3 +161,36 @@ fractions = {{train = 0.5, val = 0.5}}
     res = run_process("dataset", "export", out, "--out", tmp_path / "exp")
     assert res.returncode == 0
     assert frames.read(tmp_path / "exp", frames.list_ids(tmp_path / "exp")[0])["meta"]["depth_kind"] == "range"
+    res = run_process("dataset", "rectify", out, "--out", tmp_path / "rect", "--fov-deg", "100")
+    assert res.returncode == 0, res.stderr
+    ids = frames.list_ids(tmp_path / "rect")
+    r = frames.read(tmp_path / "rect", ids[0])
+    assert len(ids) == 2 and r["meta"]["depth_kind"] == "planar" and r["meta"]["camera_model"] == "pinhole"
+    assert r["K"][0, 0] == pytest.approx((r["depth"].shape[1] / 2) / math.tan(math.radians(50)))
+
+
+@pytest.mark.blender
+def test_rectified_views_back_project_like_pinhole_frames(tmp_path):
+    from orchardgen import camera
+    from orchardgen.rectify import pinhole_K, rectify
+    from tests.test_render_geometry import _surface_error
+
+    d = render_jobs(tmp_path / "tree", RECIPE, sets=["equisolid_hd"])
+    tree = model.load(TINY)
+    errs = []
+    for fid in frames.list_ids(d):
+        f = frames.read(d, fid)
+        lens = _lens(f)
+        K = pinhole_K(320, 240, 100.0)
+        rgb, depth, labels = rectify(lens, f["rgb"], f["depth"], f["labels"], K, 320, 240)
+        assert rgb.shape == (240, 320, 3) and set(np.unique(labels)) <= set(np.unique(f["labels"]))
+        t2w = np.asarray(f["meta"]["tree_to_world"])
+        for code in (1, 2, 3):
+            # Away from silhouettes (1 px in), where one surface lies under each resampled pixel.
+            inner = cv2.erode((labels == code).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            pts = camera.backproject(K, f["cam2world"], depth, inner)
+            if len(pts):
+                errs.append(_surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
+    e = np.concatenate(errs)
+    assert len(e) > 300
+    assert np.median(e) <= 0.5e-3 and np.percentile(e, 90) <= 3e-3, (np.median(e), np.percentile(e, 90))
