@@ -182,3 +182,19 @@ def look_along(ray: np.ndarray) -> np.ndarray:
         x = np.array([1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
     return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def range_to_planar(lens: FisheyeLens, range_depth: np.ndarray) -> np.ndarray:
+    """Planar z of a fisheye range map (0 where nothing was hit or the ray points sideways or back)."""
+    rays, ok = pixel_rays(lens)
+    z = rays[..., 2]
+    return np.where(ok & (range_depth > 0) & (z > 1e-6), range_depth * z, 0.0).astype(np.float32)
+
+
+def planar_to_range(K: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Range (distance along the ray) of a pinhole planar depth map."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    return (depth * np.sqrt(1.0 + x * x + y * y)).astype(np.float32)

@@ -158,6 +158,13 @@ fractions = {{train = 0.5, val = 0.5}}
     lens = fisheye.FisheyeLens(**{**f["camera_params"], "k": tuple(f["camera_params"]["k"])})
     pts = fisheye.backproject(lens, f["cam2world"], f["depth"], f["labels"] > 0)
     assert len(pts) and np.all(np.isfinite(pts))
+    # The reader gives planar z on request: the camera-frame z of the back-projected points.
+    g = next(dataset.open(out).frames(depth_kind="planar"))
+    m = (f["labels"] > 0) & (f["depth"] > 0)
+    z = ((pts - f["cam2world"][:3, 3]) @ f["cam2world"][:3, :3])[:, 2]
+    assert g["depth_kind"] == "planar" and np.allclose(g["depth"][m], z, atol=1e-5)
+    h = next(dataset.open(out).frames(depth_kind="range"))
+    assert np.array_equal(h["depth"], f["depth"])
     res = run_process("dataset", "export", out, "--out", tmp_path / "exp")
     assert res.returncode == 0
     assert frames.read(tmp_path / "exp", frames.list_ids(tmp_path / "exp")[0])["meta"]["depth_kind"] == "range"

@@ -55,11 +55,22 @@ class Dataset:
                 yield from shards.rows_of_batch(batch)
 
     def frames(self, split=None, tree=None, camera_set=None, material=None, columns=None,
-               decode: bool = True) -> Iterator[dict]:
-        """Frames of the matching shards, in manifest order; memory bounded by a couple of rows."""
+               decode: bool = True, depth_kind: str | None = None) -> Iterator[dict]:
+        """Frames of the matching shards, in manifest order; memory bounded by a couple of rows.
+        ``depth_kind`` = ``planar`` or ``range`` converts each frame's depth to that kind (fisheye frames
+        store range, pinhole frames planar z); None leaves it as stored."""
+        if depth_kind not in (None, "planar", "range"):
+            raise InputError(f"depth_kind: must be planar or range, got {depth_kind!r}")
         for entry in self.select(split, tree, camera_set, material):
             for row in self._iter_rows(entry, columns):
-                yield shards.decode_row(row) if decode else row
+                if not decode:
+                    yield row
+                    continue
+                f = shards.decode_row(row)
+                if depth_kind and "depth" in f and f.get("depth_kind", "planar") != depth_kind:
+                    f["depth"] = convert_depth(f, depth_kind)
+                    f["depth_kind"] = depth_kind
+                yield f
 
     def _build_index(self) -> dict[str, tuple[str, int]]:
         idx = {}
@@ -106,6 +117,16 @@ class Dataset:
                 members.append(shards.decode_row(row))
             if members:
                 yield members
+
+
+def convert_depth(f: dict, kind: str):
+    """A decoded frame's depth as ``kind`` (planar or range)."""
+    from orchardgen import fisheye
+
+    if kind == "range":  # stored planar (pinhole)
+        return fisheye.planar_to_range(f["K"], f["depth"])
+    p = dict(f["camera_params"])
+    return fisheye.range_to_planar(fisheye.FisheyeLens(**{**p, "k": tuple(p["k"])}), f["depth"])
 
 
 def open_dataset(data_dir) -> Dataset:

@@ -203,6 +203,18 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
         "device": device or recipe.render.device,
     }
     frames = []
+    fit_px = None
+    if cs.intrinsics.opencv_fisheye:  # how well Cycles' polynomial reproduces the calibration
+        import logging
+
+        from orchardgen import fisheye
+
+        fx, fy, cx, cy, *k = cs.intrinsics.opencv_fisheye
+        _, fit_px = fisheye.from_opencv(fx, fy, cx, cy, k, *cs.resolution, cs.intrinsics.fov_deg,
+                                        cs.intrinsics.sensor_width_mm, where=f"camera_sets.{cs.name}.intrinsics")
+        logging.getLogger("orchardgen.render").info(
+            f"camera set {cs.name}: OpenCV fisheye calibration fitted to Cycles' lens polynomial, worst error"
+            f" {fit_px:.3f} px over the field of view")
     for v in expand(cs, seed):
         if v.fisheye is None:
             K = camera.intrinsics(v.lens)
@@ -222,6 +234,7 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
                 "box_present": v.box, "box_size": list(recipe.box.size) if v.box else None, "seed": seed,
                 "camera_model": "pinhole" if v.fisheye is None else v.fisheye.model,
                 "depth_kind": "planar" if v.fisheye is None else "range",
+                **({"opencv_fisheye_fit_worst_px": fit_px} if fit_px is not None else {}),
             },
         })
     return {
