@@ -168,6 +168,8 @@ fractions = {{train = 0.5, val = 0.5}}
     res = run_process("dataset", "export", out, "--out", tmp_path / "exp")
     assert res.returncode == 0
     assert frames.read(tmp_path / "exp", frames.list_ids(tmp_path / "exp")[0])["meta"]["depth_kind"] == "range"
+    res = run_process("dataset", "preview", out, "--out", tmp_path / "pv")
+    assert res.returncode == 0 and (tmp_path / "pv" / "index.html").is_file()
     res = run_process("dataset", "rectify", out, "--out", tmp_path / "rect", "--fov-deg", "100")
     assert res.returncode == 0, res.stderr
     ids = frames.list_ids(tmp_path / "rect")
