@@ -1,0 +1,100 @@
+"""Multi-view refiners and the view-group loader."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from orchardgen.refine.models import DinoRGBDRefiner, StereoUNet, tiny_dino  # noqa: E402
+
+
+def _inputs(B, V, H=56, W=84, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(B, V, 3, H, W, generator=g), torch.rand(B, V, 1, H, W, generator=g) * 3 + 1
+
+
+@pytest.mark.parametrize("pairs", [1, 2, 3, 4])
+@pytest.mark.parametrize("kind", ["cnn", "dino"])
+def test_shapes_and_gradients(pairs, kind):
+    V = 2 * pairs
+    H, W = (56, 84) if kind == "cnn" else (56, 112)
+    m = StereoUNet(V, base=8, levels=2) if kind == "cnn" else DinoRGBDRefiner(tiny_dino(), V, base=8, levels=2)
+    rgb, d = _inputs(2, V, H, W)
+    out = m(rgb, d)
+    assert out.shape == (2, V, H, W) and torch.all(out > 0)
+    out.mean().backward()
+    trainable = [p for p in m.parameters() if p.requires_grad]
+    assert trainable and all(p.grad is not None for p in trainable)
+    if kind == "dino":
+        assert all(p.grad is None for p in m.dino.parameters())  # frozen encoder
+
+
+@pytest.mark.parametrize("kind", ["cnn", "dino"])
+@pytest.mark.parametrize("inputs", ["rgbd", "rgb", "depth"])
+def test_fusion_off_decodes_views_independently(kind, inputs):
+    V = 4
+    H, W = 56, 112
+
+    def make(fusion):
+        torch.manual_seed(1)
+        if kind == "cnn":
+            return StereoUNet(V, inputs=inputs, base=8, levels=2, fusion=fusion).eval()
+        return DinoRGBDRefiner(tiny_dino(), V, inputs=inputs, base=8, levels=2, fusion=fusion).eval()
+
+    rgb, d = _inputs(1, V, H, W)
+    rgb2, d2 = rgb.clone(), d.clone()
+    rgb2[:, 3] = torch.randn_like(rgb2[:, 3])
+    d2[:, 3] = d2[:, 3] * 1.7
+    for fusion, independent in ((False, True), (True, False)):
+        m = make(fusion)
+        with torch.no_grad():
+            a, b = m(rgb, d), m(rgb2, d2)
+        same = torch.allclose(a[:, :3], b[:, :3], atol=1e-6)
+        assert same is independent, (kind, inputs, fusion)
+        assert not torch.allclose(a[:, 3], b[:, 3])
+
+
+def test_bounded_residual():
+    m = StereoUNet(2, base=8, levels=2, residual=0.25)
+    rgb, d = _inputs(1, 2)
+    with torch.no_grad():
+        out = m(rgb, d)
+    assert torch.all((out - d[:, :, 0]).abs() <= 0.25 + 1e-6)
+
+
+@pytest.mark.blender
+def test_group_loader_never_mixes_trees_or_splits(ref):
+    from orchardgen import dataset
+    from orchardgen.predictions import Writer
+    from orchardgen.refine.data import view_groups
+
+    ds = dataset.open(ref)
+    import shutil
+
+    shutil.rmtree(ref / "predictions" / "refine_in", ignore_errors=True)
+    w = Writer(ref, "refine_in", "metric", {"test": True})
+    for e in ds.shards:
+        w.write_task(e["task_id"], ((f["frame_id"], f["depth"] * 1.1 + 0.05) for f in ds.frames(
+            split=e["split"], tree=e["tree_id"], camera_set=e["camera_set"], material=e["material"])))
+    w.finish([], [])
+    seen = 0
+    for split in ("train", "val"):
+        for g in view_groups(ref, split, "refine_in", pairs=1, size=(84, 56)):
+            seen += 1
+            assert g["rgb"].shape == (2, 3, 56, 84) and g["gt"].shape == (2, 56, 84)
+            trees = {fid.split(".")[0] for fid in g["frame_ids"]}
+            assert trees == {g["tree_id"]} and g["split"] == split
+            assert set(ds.splits[split]) >= trees
+            # GT resized by nearest neighbour: every value exists in the full-resolution ground truth.
+            full = ds.get(g["frame_ids"][0])["depth"]
+            assert set(np.unique(g["gt"][0]).tolist()) <= set(np.unique(full).tolist())
+            # The input depth is the prediction set's, resized bilinearly (not the ground truth).
+            import cv2
+
+            want = cv2.resize((full * 1.1 + 0.05).astype(np.float32), (84, 56), interpolation=cv2.INTER_LINEAR)
+            assert np.allclose(g["depth_in"][0, 0], want, atol=1e-5)
+            # The target's stereo partner comes second; baseline along camera-right.
+            base = g["cam2world"][1, :3, 3] - g["cam2world"][0, :3, 3]
+            assert np.linalg.norm(base) == pytest.approx(0.24, abs=1e-6)
+    assert seen == 6  # 3 trees x one stereo pair x 2 targets
+    shutil.rmtree(ref / "predictions" / "refine_in")
