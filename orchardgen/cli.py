@@ -56,7 +56,7 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import calib, dataset, infer, render, train, trees
+    from orchardgen.commands import calib, dataset, infer, refine, render, train, trees
 
     cli.add_command(trees.group)
     cli.add_command(render.render)
@@ -69,6 +69,7 @@ def _register() -> None:
     cli.add_command(infer.tile_cmd)
     cli.add_command(infer.predict_cmd)
     cli.add_command(train.train_cmd)
+    cli.add_command(refine.group)
 
 
 _register()

@@ -98,3 +98,46 @@ def test_group_loader_never_mixes_trees_or_splits(ref):
             assert np.linalg.norm(base) == pytest.approx(0.24, abs=1e-6)
     assert seen == 6  # 3 trees x one stereo pair x 2 targets
     shutil.rmtree(ref / "predictions" / "refine_in")
+
+
+def _input_set(ref, name="refine_in2"):
+    import shutil
+
+    from orchardgen import dataset
+    from orchardgen.predictions import Writer
+
+    ds = dataset.open(ref)
+    shutil.rmtree(ref / "predictions" / name, ignore_errors=True)
+    w = Writer(ref, name, "metric", {"test": True})
+    rng = np.random.default_rng(0)
+    for e in ds.shards:
+        w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
+                                     + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.frames(
+            split=e["split"], tree=e["tree_id"], camera_set=e["camera_set"], material=e["material"])))
+    w.finish([], [])
+    return name
+
+
+@pytest.mark.blender
+def test_refine_learns_then_predict_and_eval(ref, tmp_path):
+    import json
+
+    from tests.conftest import run_process
+
+    name = _input_set(ref)
+    run = tmp_path / "run"
+    res = run_process("refine", "train", "--data", ref, "--pred", name, "--out", run, "--epochs", "8", "--size", "80x56",
+                      "--lr", "3e-3")
+    assert res.returncode == 0, res.stderr
+    hist = json.loads((run / "summary.json").read_text())["history"]
+    assert hist[-1]["train_loss"] < 0.8 * hist[0]["train_loss"], hist
+    res = run_process("refine", "predict", "--run", run, "--data", ref, "--name", "refined", "--split", "val")
+    assert res.returncode == 0, res.stderr
+    res = run_process("eval", ref, "--pred", "refined", "--mask", "tree", "--no-plots", "--out", tmp_path / "e.json")
+    assert res.returncode == 0, res.stderr
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["frames"] == 2 and e["frames_missing_prediction"] == 2  # the mono front frames have no group
+    import shutil
+
+    shutil.rmtree(ref / "predictions" / name)
+    shutil.rmtree(ref / "predictions" / "refined")

@@ -44,7 +44,7 @@ def _prepare(f: dict, pred: np.ndarray, size: tuple[int, int], calib):
 
 
 def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(112, 84), calib: dict | None = None,
-                camera_set=None):
+                camera_set=None, tree=None):
     """Yield groups as dicts of stacked numpy arrays (views first)."""
     from orchardgen import dataset
     from orchardgen.predictions import PredictionSet
@@ -53,7 +53,7 @@ def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(112,
         raise ValueError("pairs must be >= 1")
     ds = dataset.open(data_dir)
     ps = PredictionSet(data_dir, pred_name)
-    for entry in ds.select(split=split, camera_set=camera_set):
+    for entry in ds.select(split=split, camera_set=camera_set, tree=tree):
         views = []
         preds = ps.iter_task(entry["task_id"])  # in the shard's row order: walk both in step
         nxt = next(preds, None)
