@@ -141,3 +141,23 @@ def test_refine_learns_then_predict_and_eval(ref, tmp_path):
 
     shutil.rmtree(ref / "predictions" / name)
     shutil.rmtree(ref / "predictions" / "refined")
+
+
+@pytest.mark.blender
+def test_sweep_writes_the_ablation_table(ref, tmp_path):
+    from tests.conftest import run_process
+
+    name = _input_set(ref, "refine_in3")
+    res = run_process("refine", "sweep", "--data", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",
+                      "--inputs", "rgbd,depth", "--seeds", "0,1", "--epochs", "1", "--size", "80x56")
+    assert res.returncode == 0, res.stderr
+    table = (tmp_path / "sw" / "table.md").read_text()
+    assert table.count("\n") == 2 + 4 and "± " in table
+    rows = (tmp_path / "sw" / "sweep.csv").read_text().splitlines()
+    assert len(rows) == 5
+    res = run_process("refine", "train", "--data", ref, "--pred", name, "--out", tmp_path / "x", "--pairs", "2")
+    assert res.returncode == 2 and "no stereo groups of 2 pair(s)" in res.stderr
+    import shutil
+
+    for p in (ref / "predictions").glob(f"{name}*"):
+        shutil.rmtree(p)

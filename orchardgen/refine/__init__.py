@@ -1,2 +1,1 @@
-"""Multi-view depth refinement (torch only): models and the view-group loader. Training, prediction and
-the ablation sweep commands are not built yet."""
+"""Multi-view depth refinement (torch only): models, the view-group loader, training, prediction, sweep."""

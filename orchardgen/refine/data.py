@@ -43,7 +43,7 @@ def _prepare(f: dict, pred: np.ndarray, size: tuple[int, int], calib):
             "cam2world": f["cam2world"], "frame_id": f["frame_id"], "view": f["view"]}
 
 
-def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(112, 84), calib: dict | None = None,
+def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(224, 168), calib: dict | None = None,
                 camera_set=None, tree=None):
     """Yield groups as dicts of stacked numpy arrays (views first)."""
     from orchardgen import dataset

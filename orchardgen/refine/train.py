@@ -36,8 +36,8 @@ class RefineConfig:
     residual: float = 0.0  # 0: positive output (softplus); r > 0: input + r·tanh
     base: int = 16
     levels: int = 3
-    width: int = 112
-    height: int = 84
+    width: int = 224
+    height: int = 168
     dino: str = "tiny"  # tiny (random, not pretrained) or a local Dinov2 model directory
     target: str = "tree"
     depth_range: tuple = (0.05, 20.0)
@@ -191,6 +191,9 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
                 break
         if stopped == "max_steps":
             break
+        if n == 0 and state["step_in_epoch"] == 0:
+            raise InputError(f"{data_dir}: no stereo groups of {cfg.pairs} pair(s) with predictions {cfg.pred!r}"
+                             f" in split {cfg.train_split!r}")
         v = validate(model, data_dir, cfg)
         state["history"].append({"epoch": state["epoch"], "train_loss": total / max(n, 1), "val_loss": v})
         if state["best"] is None or (math.isfinite(v) and v < state["best"]):
