@@ -65,6 +65,7 @@ bench: setup
 	$(PY) bench/calib_speed.py
 	$(PY) bench/tile_speed.py
 	$(PY) bench/train_speed.py
+	$(PY) bench/refine_speed.py
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup
