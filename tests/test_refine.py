@@ -161,3 +161,30 @@ def test_sweep_writes_the_ablation_table(ref, tmp_path):
 
     for p in (ref / "predictions").glob(f"{name}*"):
         shutil.rmtree(p)
+
+
+@pytest.mark.blender
+def test_refine_resume_and_calibrated_input(ref, tmp_path):
+    import json
+
+    from safetensors.torch import load_file
+
+    from orchardgen.refine.data import view_groups
+    from orchardgen.refine.train import RefineConfig, train
+
+    name = _input_set(ref, "refine_in4")
+    cfg = RefineConfig(pred=name, width=80, height=56, epochs=2)
+    train(ref, cfg, tmp_path / "a", max_steps=3)
+    train(ref, cfg, tmp_path / "b", max_steps=1)
+    train(ref, cfg, tmp_path / "b", max_steps=2, resume=True)
+    a = load_file(str(tmp_path / "a" / "latest" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "latest" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    calib = tmp_path / "c.json"
+    calib.write_text(json.dumps({"space": "depth", "global": {"alpha": 0.5, "beta": 0.0}, "kind": "metric"}))
+    g0 = next(view_groups(ref, "train", name, 1, (80, 56)))
+    g1 = next(view_groups(ref, "train", name, 1, (80, 56), {"alpha": 0.5, "beta": 0.0, "space": "depth"}))
+    assert np.allclose(g1["depth_in"], 0.5 * g0["depth_in"], atol=1e-5)
+    import shutil
+
+    shutil.rmtree(ref / "predictions" / name)

@@ -25,10 +25,11 @@ def group() -> None:
 @click.option("--epochs", type=click.IntRange(min=1), default=5, show_default=True)
 @click.option("--lr", type=float, default=1e-3, show_default=True)
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--calib", help="calib.json (calibrate fit) to apply to the input depth first.")
 @click.option("--resume", is_flag=True)
 @click.option("--max-steps", type=click.IntRange(min=1))
-def train_cmd(data, pred, out, model, inputs, pairs, fusion, residual, size, dino, target, epochs, lr, seed, resume,
-              max_steps) -> None:
+def train_cmd(data, pred, out, model, inputs, pairs, fusion, residual, size, dino, target, epochs, lr, seed, calib,
+              resume, max_steps) -> None:
     """Train a refiner (SiLog summed over the views; Adam with warm-up, clipping, early stopping)."""
     from orchardgen.commands.render import parse_resolution
     from orchardgen.dataset import manifest
@@ -39,7 +40,7 @@ def train_cmd(data, pred, out, model, inputs, pairs, fusion, residual, size, din
     PredictionSet(data, pred)
     w, h = parse_resolution(size)
     cfg = RefineConfig(pred=pred, model=model, inputs=inputs, pairs=pairs, fusion=fusion, residual=residual,
-                       width=w, height=h, dino=dino, target=target, epochs=epochs, lr=lr, seed=seed)
+                       width=w, height=h, dino=dino, target=target, epochs=epochs, lr=lr, seed=seed, calib=calib)
     s = train(data, cfg, out, resume=resume, max_steps=max_steps)
     click.echo(f"{s['stopped']}: {s['step']} steps, best validation loss {s['best_val_loss']},"
                f" {s['trainable_parameters']:,} trainable parameters; wrote {out}")

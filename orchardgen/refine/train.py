@@ -49,6 +49,17 @@ class RefineConfig:
     seed: int = 0
     train_split: str = "train"
     val_split: str = "val"
+    calib: str | None = None  # calib.json (calibrate fit) applied to the input depth
+
+    def calibration(self) -> dict | None:
+        if not self.calib:
+            return None
+        try:
+            c = json.loads(Path(self.calib).read_text())
+            return {"alpha": c["global"]["alpha"], "beta": c["global"]["beta"], "space": c["space"],
+                    "kind": c.get("kind", "metric")}
+        except (FileNotFoundError, KeyError, json.JSONDecodeError):
+            raise InputError(f"--calib: {self.calib}: not a calib.json written by calibrate fit") from None
 
     def check(self) -> None:
         if self.model not in ("cnn", "dino"):
@@ -78,7 +89,7 @@ def build(cfg: RefineConfig):
 
 
 def _batches(data_dir, cfg: RefineConfig, split: str, rng: np.random.Generator | None):
-    groups = view_groups(data_dir, split, cfg.pred, cfg.pairs, (cfg.width, cfg.height))
+    groups = view_groups(data_dir, split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), cfg.calibration())
     buf = []
     for g in groups:
         buf.append(g)
@@ -153,6 +164,7 @@ def validate(model, data_dir, cfg: RefineConfig) -> float:
 
 def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps: int | None = None) -> dict:
     cfg.check()
+    cfg.calibration()  # a bad calib.json is a one-line error before any work
     torch.manual_seed(cfg.seed)
     run = Path(run_dir)
     model = build(cfg)
@@ -254,8 +266,8 @@ def predict(run_dir, data_dir, name: str, split: str | None = None) -> dict:
             for row in ds.frames(split=e["split"], tree=e["tree_id"], camera_set=e["camera_set"],
                                  material=e["material"], columns=["frame_id", "width", "height"], decode=False):
                 sizes[row["frame_id"]] = (row["width"], row["height"])
-            for g in view_groups(data_dir, sp, cfg.pred, cfg.pairs, (cfg.width, cfg.height), camera_set=e["camera_set"],
-                                 tree=e["tree_id"]):
+            for g in view_groups(data_dir, sp, cfg.pred, cfg.pairs, (cfg.width, cfg.height), cfg.calibration(),
+                                 camera_set=e["camera_set"], tree=e["tree_id"]):
                 if g["frame_ids"][0] in out:
                     continue
                 rgb, d, _ = _tensors(g)
