@@ -92,7 +92,7 @@ def load(path) -> DatasetRecipe:
         t.fail("materials" if not materials else "camera_sets", "must not be empty")
     resolution = None
     if t.has("resolution"):
-        resolution = scene_recipes._resolution(t, None)
+        resolution = scene_recipes.read_resolution(t, None)
     samples = t.int("samples", lo=1, hi=65536) if t.has("samples") else None
     seed = t.int("seed", 0, lo=0, hi=2**31 - 1)
     gt_only = t.bool("gt_only", False)

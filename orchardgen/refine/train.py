@@ -2,7 +2,7 @@
 
 Loss: SiLog summed over the views of a group, on the target mask within the depth range. Adam with a
 linear warm-up, gradient clipping, early stopping on the validation loss. A run holds ``config.json``,
-``best.safetensors`` and ``latest/`` (weights, optimizer, step counters) for ``--resume``.
+``best.safetensors`` and ``latest/`` (:mod:`orchardgen.train.checkpoint`) for ``--resume``.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from orchardgen import atomic
 from orchardgen.errors import InputError
 from orchardgen.refine.data import MASK_NAMES, view_groups
 from orchardgen.refine.models import DinoRGBDRefiner, StereoUNet, tiny_dino
+from orchardgen.train import checkpoint
 from orchardgen.train.losses import silog
 
 log = logging.getLogger("orchardgen.refine")
@@ -112,45 +112,6 @@ def group_loss(out, gt, masks, cfg: RefineConfig):
     return sum(silog(out[:, v], gt[:, v], m[:, v]) for v in range(out.shape[1]))
 
 
-def _save_latest(run: Path, model, opt, state: dict) -> None:
-    from safetensors.torch import save_file
-
-    tmp = run / ".tmp-latest"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
-    osd = opt.state_dict()
-    tensors = {f"{pid}.{k}": v for pid, st in osd["state"].items() for k, v in st.items() if torch.is_tensor(v)}
-    tensors["torch_rng"] = torch.get_rng_state()
-    save_file(tensors, str(tmp / "optimizer.safetensors"))
-    (tmp / "state.json").write_text(json.dumps({**state, "param_groups": osd["param_groups"]}, default=float))
-    old = run / ".old-latest"
-    shutil.rmtree(old, ignore_errors=True)
-    if (run / "latest").exists():
-        (run / "latest").rename(old)
-    tmp.rename(run / "latest")
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def _load_latest(run: Path, model, opt) -> dict:
-    from safetensors.torch import load_file
-
-    d = run / "latest"
-    if not (d / "state.json").is_file():
-        raise InputError(f"--resume: {run} has no latest checkpoint")
-    model.load_state_dict(load_file(str(d / "model.safetensors")))
-    st = json.loads((d / "state.json").read_text())
-    t = load_file(str(d / "optimizer.safetensors"))
-    state = {}
-    for k, v in t.items():
-        if k != "torch_rng":
-            pid, name = k.split(".", 1)
-            state.setdefault(int(pid), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": st.pop("param_groups")})
-    torch.set_rng_state(t["torch_rng"])
-    return st
-
-
 def validate(model, data_dir, cfg: RefineConfig) -> float:
     model.eval()
     losses = []
@@ -172,7 +133,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     opt = torch.optim.Adam(params, lr=cfg.lr)
     state = {"epoch": 0, "step_in_epoch": 0, "step": 0, "best": None, "bad": 0, "history": []}
     if resume:
-        state.update(_load_latest(run, model, opt))
+        state.update(checkpoint.load_state(checkpoint.latest_dir(run), model, opt))
     run.mkdir(parents=True, exist_ok=True)
     atomic.write_text(run / "config.json", json.dumps(asdict(cfg), indent=1))
     steps_now = 0
@@ -222,7 +183,9 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
         if state["bad"] >= cfg.patience:
             stopped = "early_stopping"
             break
-    _save_latest(run, model, opt, state)
+    tmp = checkpoint.fresh_dir(run / ".tmp-latest")
+    checkpoint.save_state(tmp, model, opt, state)
+    checkpoint.swap_dir(tmp, run / "latest")
     summary = {"stopped": stopped, "step": state["step"], "best_val_loss": state["best"], "history": state["history"],
                "trainable_parameters": sum(p.numel() for p in params)}
     atomic.write_text(run / "summary.json", json.dumps(summary, indent=1, default=float))

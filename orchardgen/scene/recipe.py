@@ -178,7 +178,7 @@ def _intrinsics(t: Table, base: Intrinsics) -> Intrinsics:
     )
 
 
-def _resolution(t: Table, default) -> tuple[int, int]:
+def read_resolution(t: Table, default) -> tuple[int, int]:
     v = t.raw("resolution", list(default))
     if (not isinstance(v, list) or len(v) != 2
             or not all(isinstance(x, int) and not isinstance(x, bool) and 8 <= x <= 16384 for x in v)):
@@ -237,7 +237,7 @@ def load(path) -> SceneRecipe:
     r = t.sub("render")
     d = RenderSettings()
     render = RenderSettings(
-        resolution=_resolution(r, d.resolution),
+        resolution=read_resolution(r, d.resolution),
         samples=r.int("samples", d.samples, lo=1, hi=65536),
         denoise=r.str("denoise", d.denoise, choices=DENOISERS),
         seed=r.int("seed", d.seed, lo=0, hi=2**31 - 1),
@@ -298,7 +298,7 @@ def load(path) -> SceneRecipe:
         sets[sname] = CameraSet(
             name=sname, box=st.bool("box", False), shots=shots,
             intrinsics=_intrinsics(st.sub("intrinsics"), intr),
-            resolution=_resolution(st, render.resolution),
+            resolution=read_resolution(st, render.resolution),
         )
     if not sets:
         t.fail("camera_sets", "the recipe defines no camera set")

@@ -31,8 +31,7 @@ from pathlib import Path
 import torch
 
 from orchardgen import atomic
-from orchardgen.errors import InputError
-from orchardgen.train import losses
+from orchardgen.train import checkpoint, losses
 from orchardgen.train.config import TrainConfig
 from orchardgen.train.da2 import build_model
 from orchardgen.train.data import ShardFrames, steps_per_epoch
@@ -102,64 +101,17 @@ def plain_model(model):
     return m
 
 
-def _swap_dir(tmp: Path, final: Path) -> None:
-    old = final.with_name(f".old-{final.name}")
-    if final.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
-
-
 def save_latest(run: Path, model, opt, sched, state: dict) -> None:
-    from safetensors.torch import save_file
-
-    tmp = run / ".tmp-latest"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(sd, str(tmp / "model.safetensors"))
+    tmp = checkpoint.fresh_dir(run / ".tmp-latest")
     base = model.get_base_model() if hasattr(model, "get_base_model") else model
     base.config.save_pretrained(str(tmp))
-    osd = opt.state_dict()
-    tensors = {"torch_rng": torch.get_rng_state()}
-    scalars = {}
-    for pid, st in osd["state"].items():
-        for k, v in st.items():
-            if torch.is_tensor(v):
-                tensors[f"opt.{pid}.{k}"] = v.detach().cpu().contiguous()
-            else:
-                scalars[f"{pid}.{k}"] = v
-    save_file(tensors, str(tmp / "train_state.safetensors"))
-    doc = dict(state)
-    doc["optimizer"] = {"param_groups": osd["param_groups"], "scalars": scalars}
-    doc["scheduler"] = sched.state_dict()
-    (tmp / "train_state.json").write_text(json.dumps(doc, indent=1, default=float))
-    _swap_dir(tmp, run / "latest")
+    checkpoint.save_state(tmp, model, opt, {**state, "scheduler": sched.state_dict()})
+    checkpoint.swap_dir(tmp, run / "latest")
 
 
 def load_latest(run: Path, model, opt, sched) -> dict:
-    from safetensors.torch import load_file
-
-    d = run / "latest"
-    if not d.is_dir() and (run / ".old-latest").is_dir():
-        d = run / ".old-latest"
-    if not (d / "train_state.json").is_file():
-        raise InputError(f"--resume: {run} has no latest checkpoint")
-    model.load_state_dict(load_file(str(d / "model.safetensors")))
-    doc = json.loads((d / "train_state.json").read_text())
-    tensors = load_file(str(d / "train_state.safetensors"))
-    state = {}
-    for k, v in tensors.items():
-        if k.startswith("opt."):
-            _, pid, name = k.split(".", 2)
-            state.setdefault(int(pid), {})[name] = v
-    for key, v in doc["optimizer"]["scalars"].items():
-        pid, name = key.split(".", 1)
-        state.setdefault(int(pid), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": doc["optimizer"]["param_groups"]})
+    doc = checkpoint.load_state(checkpoint.latest_dir(run), model, opt)
     sched.load_state_dict(doc["scheduler"])
-    torch.set_rng_state(tensors["torch_rng"])
     return doc
 
 
@@ -181,7 +133,7 @@ def save_best(run: Path, model, info: dict, cfg: TrainConfig, epoch: int, metric
                   "box_mode": cfg.box_mode, "head": cfg.head,
                   **({"lite_fpn_width": cfg.lite_fpn_width} if cfg.head == "lite_fpn" else {})}
     (tmp / "orchardgen.json").write_text(json.dumps({"model_info": model_info, "val": metrics}, indent=1))
-    _swap_dir(tmp, run / "best")
+    checkpoint.swap_dir(tmp, run / "best")
 
 
 @torch.no_grad()
