@@ -5,17 +5,19 @@
    with synthetic predictions; the sweep must cost at most 2x one fit. Side by side in the same run (the
    machine may be shared: compare the ratios): reading and decoding alone (what the fit reads through the
    join, nothing scored: the fit's ceiling), the fit that scores from pixels in a second read (the earlier
-   way), and ``--jobs 2`` against one process.
+   way), and ``--jobs 2`` against one process (and, in fresh processes, on a dataset of ``--jobs-rows`` train
+   frames in ``--jobs-shards`` shards, large enough that the workers' start is paid off).
 2. Peak memory while streaming 2,400 synthetic 1920x1080 frames generated on the fly through the
    per-frame statistics (must stay flat and under 500 MB), against np.linalg.lstsq on the pixels of a
    subset small enough to fit comfortably (under 4 GB).
 
-    .venv/bin/python bench/calib_speed.py [--rows 24] [--stream-frames 2400] [--lstsq-frames 150]
+    .venv/bin/python bench/calib_speed.py [--rows 24] [--stream-frames 2400] [--lstsq-frames 150] [--jobs-rows 240]
 """
 
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -210,6 +212,9 @@ def main():
     ap.add_argument("--train-trees", type=int, default=2)
     ap.add_argument("--stream-frames", type=int, default=2400)
     ap.add_argument("--lstsq-frames", type=int, default=150)
+    ap.add_argument("--jobs-rows", type=int, default=240, help="train frames of the dataset that --jobs 1 and 2 are"
+                    " compared on (0: skip)")
+    ap.add_argument("--jobs-shards", type=int, default=8, help="its train shards (and one val shard)")
     ap.add_argument("--repeat", type=int, default=3, help="time each step this many times, keep the fastest"
                     " (the machine may be shared)")
     ap.add_argument("--child", nargs="+")
@@ -276,7 +281,8 @@ def main():
             print(f"  calibrate fit scoring from pixels in a second read (the earlier way) {t_two:6.2f} s: one decode"
                   f" per frame is {t_two / t_fit:.2f}x faster")
             print(f"  calibrate fit --jobs 2 {t_jobs:6.2f} s = {t_fit / t_jobs:.2f}x one process ({len(cfit.entries_for(data))}"
-                  " shards; process start included)")
+                  " shards; the workers start once per process and are kept, so the fastest run leaves out their"
+                  " start: the fresh-process lines below include it)")
             print(f"  in CPU time: calibrate fit {c_fit:6.2f} s = {frames / c_fit:6.1f} frames per CPU-second"
                   f"{' (target >= 40)' if mask == 'tree' else ''}; read + decode alone {frames / c_dec:6.1f}; the"
                   f" sweep {c_sweep / c_fit:.2f}x one fit")
@@ -290,6 +296,17 @@ def main():
             print(f"  calibrate fit on a zstd prediction set (the format before) {t_z:6.2f} s"
                   f"  {frames / t_z:6.1f} frames/s per core ({frames / c_z:.1f} per CPU-second) = {t_z / t_fit:.2f}x"
                   f" the uncompressed set's time, at {size[zpred] / size[data]:.2f}x its bytes")
+        if args.jobs_rows:
+            big = make_dataset(tmp / "big", args.jobs_rows, args.jobs_shards, rendered=rendered)
+            n_big = json.loads((big / "dataset.json").read_text())["totals"]["frames"]
+            for mask in ("tree",):
+                one, two = (min((child("fit", big, mask, j) for _ in range(max(1, args.repeat))),
+                                key=lambda r: r["wall_s"]) for j in (1, 2))
+                print(f"calibrate fit, {mask} mask, {n_big} frames in {args.jobs_shards + 1} shards, each in a fresh"
+                      f" process (start and imports excluded, the workers' start included): --jobs 1"
+                      f" {one['wall_s']:.2f} s ({n_big / one['wall_s']:.1f} frames/s), --jobs 2 {two['wall_s']:.2f} s"
+                      f" ({n_big / two['wall_s']:.1f} frames/s) = {one['wall_s'] / two['wall_s']:.2f}x --jobs 1")
+            shutil.rmtree(tmp / "big")
         for mask in ("tree",):
             one, two = (min((child("fit", data, mask, j) for _ in range(max(1, args.repeat))), key=lambda r: r["wall_s"])
                         for j in (1, 2))

@@ -104,6 +104,67 @@ def eroded(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.erode(m, disc(radius), borderType=cv2.BORDER_CONSTANT, borderValue=1).view(bool)
 
 
+_widths_cache: dict[int, np.ndarray] = {}
+
+
+def _half_widths(radius: int) -> np.ndarray:
+    """The half-width of each row (dy = -r..r) of :func:`disc`, whose rows are runs centred on the middle
+    column (checked; cached)."""
+    h = _widths_cache.get(radius)
+    if h is None:
+        k = disc(radius).astype(bool)
+        h = k.sum(axis=1) // 2
+        c = k.shape[1] // 2
+        for row, hw in zip(k, h):
+            if not (row[c - hw:c + hw + 1].all() and row.sum() == 2 * hw + 1):
+                raise AssertionError(f"the erosion disc of radius {radius} has a row that is not a centred run")
+        h = _widths_cache[radius] = h
+    return h
+
+
+def eroded_at(mask: np.ndarray, radii, idx: np.ndarray) -> list:
+    """``[eroded(mask, r).ravel()[idx] for r in radii]`` (None for r ≤ 0), exactly, from one bit-packed copy
+    of the mask: each row of the disc is a centred run of half-width h, so the erosion is the AND, over the
+    disc's rows dy, of the mask eroded along its rows by h (h = 1, 2, …: one AND of two shifted copies each)
+    and shifted by dy. Pixels beyond the border count as inside, as for :func:`eroded`. Several times faster
+    than one OpenCV erosion per radius for the sweep's radii at 1080p."""
+    H, W = mask.shape
+    R = max([0, *radii])
+    if R == 0 or idx.size == 0:
+        return [None if r <= 0 else np.zeros(idx.size, bool) for r in radii]
+    if R >= 64:  # a shift of a whole word or more: one OpenCV erosion per radius
+        return [None if r <= 0 else eroded(np.ascontiguousarray(mask), r).ravel()[idx] for r in radii]
+    words = -(-(W + 2 * R) // 64)
+    m = mask.view(np.uint8) if mask.dtype == bool else (mask != 0).view(np.uint8)
+    pad = cv2.copyMakeBorder(np.ascontiguousarray(m), R, R, R, words * 64 - W - R, cv2.BORDER_CONSTANT, value=1)
+    M = np.packbits(pad, axis=1, bitorder="little").view("<u8")  # bit j of word k: padded column 64k + j
+    edge = np.full((M.shape[0], 1), np.uint64(0xFFFFFFFFFFFFFFFF))
+    after = np.concatenate([M[:, 1:], edge], axis=1)  # each word's right-hand neighbour
+    before = np.concatenate([edge, M[:, :-1]], axis=1)
+    widths = {r: _half_widths(r) for r in radii if r > 0}
+    rows = [M]  # rows[h]: the mask eroded along its rows by half-width h
+    for h in range(1, max(int(w.max()) for w in widths.values()) + 1):
+        s, t = np.uint64(h), np.uint64(64 - h)  # pixel x holds the mask at x + h, then at x - h
+        rows.append(rows[-1] & ((M >> s) | (after << t)) & ((M << s) | (before >> t)))
+    y = idx // W
+    x = idx - y * W + R
+    flat = y * words + (x >> 6)
+    bit = (x & 63).astype(np.uint64)
+    out = []
+    for r in radii:
+        if r <= 0:
+            out.append(None)
+            continue
+        acc = None
+        for dy, h in zip(range(-r, r + 1), widths[r]):
+            part = rows[h][R + dy:R + dy + H]
+            acc = part.copy() if acc is None else np.bitwise_and(acc, part, out=acc)
+        v = np.take(acc.reshape(-1), flat)
+        np.right_shift(v, bit, out=v)
+        out.append(np.bitwise_and(v, np.uint64(1), out=v).astype(bool))
+    return out
+
+
 def label_mask(labels: np.ndarray, mask_name: str) -> np.ndarray:
     """:func:`orchardgen.frames.mask` (the same pixels), fast for uint8 labels: every named mask is a
     contiguous run of ids ``lo..hi``, so one wrapping uint8 comparison ``labels - lo <= hi - lo`` replaces
@@ -188,10 +249,47 @@ def calibrated_depth(pred: np.ndarray, alpha: float, beta: float, space: str, ki
     return np.where(np.isfinite(d) & (d > 0), d, np.nan)
 
 
+def _order_stats(x: np.ndarray, ks: np.ndarray) -> np.ndarray:
+    """The ks-th smallest values of x (ks sorted, unique, in range): one partition at the largest k of the
+    lower half and the smallest of the upper half, then one of each outer part at its own ks (a partition
+    at every k at once rescans most of the array for each: about 3x slower for the winsorisation's tails)."""
+    n = x.size
+    lower, upper = ks[ks < n // 2], ks[ks >= n // 2]
+    split = [int(k) for k in (lower[-1:].tolist() + upper[:1].tolist())]
+    part = np.partition(x, split)
+    if lower.size > 1:
+        part[:lower[-1]].partition(lower[:-1])
+    if upper.size > 1:
+        part[upper[0] + 1:].partition(upper[1:] - (upper[0] + 1))
+    return part[ks]
+
+
+def percentiles(x: np.ndarray, qs) -> np.ndarray:
+    """``np.percentile(x, qs)`` (the linear method) of a finite float64 array, bit for bit (its virtual
+    indices and its two-sided interpolation), from :func:`_order_stats`."""
+    n = x.size
+    q = np.true_divide(np.asarray(qs, dtype=np.float64), 100)
+    virtual = (n - 1) * q
+    prev = np.floor(virtual)
+    nxt = prev + 1
+    above, below = virtual >= n - 1, virtual < 0
+    prev[above] = nxt[above] = -1
+    prev[below] = nxt[below] = 0
+    prev_i, next_i = prev.astype(np.intp) % n, nxt.astype(np.intp) % n
+    ks = np.unique(np.concatenate([prev_i, next_i]))
+    values = _order_stats(x, ks)
+    a, b = values[np.searchsorted(ks, prev_i)], values[np.searchsorted(ks, next_i)]
+    t = virtual - prev
+    diff = b - a
+    out = a + diff * t
+    np.subtract(b, diff * (1 - t), out=out, where=t >= 0.5)
+    return out
+
+
 def winsorize(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     if lo <= 0 and hi >= 100 or x.size == 0:
         return x
-    a, b = np.percentile(x, [lo, hi])
+    a, b = percentiles(x, [lo, hi])
     return np.clip(x, a, b)
 
 

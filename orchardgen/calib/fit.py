@@ -64,11 +64,24 @@ def fit_values(f: cdata.FramePair, spec: FitSpec, kind: str):
     return x[ok], y[ok], float(np.std(gt.astype(np.float64))), left
 
 
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
 def map_shards(fn, items, jobs: int):
+    """``[fn(i) for i in items]``, over ``jobs`` processes when there is more than one item. The processes
+    (spawned: nothing is forked) are started once and kept for the passes that follow (a fit's two passes,
+    a sweep's train and validation passes), so that their start and imports are paid once per command."""
     if jobs <= 1 or len(items) <= 1:
         return [fn(i) for i in items]
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        return list(ex.map(fn, items))
+    pool = _POOLS.get(jobs)
+    if pool is None:
+        pool = _POOLS[jobs] = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+    try:
+        return list(pool.map(fn, items))
+    except BaseException:
+        _POOLS.pop(jobs, None)  # a worker that died (or an interrupt) leaves the pool unusable
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
 
 
 @dataclass

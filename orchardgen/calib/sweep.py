@@ -38,6 +38,8 @@ PAPER_MIN_STD = (0.0, 0.02, 0.05, 0.10, 0.25)
 SELECT = "val_rmse_per_image"
 #: Values (lines × pixels) of one block of the validation pass's pixel-by-pixel scoring: 2 MB of float64.
 CHUNK_VALUES = 1 << 18
+#: Above this, 1/v is finite (and positive) in float64.
+TINY = 1e-300
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,8 @@ class Grid:
 
 
 def _stats(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """[w, mx, my, cxx, cyy, cxy] rows for a (k, n) stack of x against y (n,) or (k, n)."""
+    """[w, mx, my, cxx, cyy, cxy] rows for a (k, n) stack of x against y (n,) or (k, n) (two passes: the
+    means, then the centred sums)."""
     n = x.shape[-1]
     mx = x.mean(axis=-1)
     my = y.mean(axis=-1)
@@ -64,28 +67,76 @@ def _stats(x: np.ndarray, y: np.ndarray) -> np.ndarray:
                      np.einsum("...i,...i->...", dx, np.broadcast_to(dy, dx.shape))], axis=-1)
 
 
+def _clipped_stats(x: np.ndarray, y: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """:func:`_stats` of ``np.clip(x, lo, hi)`` for each row ``(lo, hi)`` of ``bounds`` against y (x, y
+    finite). The pixels between the largest ``lo`` and the smallest ``hi`` are clipped by no row: their sums
+    are the whole frame's less the rest's, so each row clips only the rest (the tails, a fifth of the
+    pixels for the paper's winsorisations). Values are shifted by their means first, so that the raw sums
+    below keep their digits (nothing cancels)."""
+    n = x.size
+    cx, cy = x.mean(), y.mean()
+    xs, ys = x - cx, y - cy
+    s1, sxx, sxy = float(xs.sum()), dot(xs, xs), dot(xs, ys)
+    sy, syy = float(ys.sum()), dot(ys, ys)
+    lo_max, hi_min = bounds[:, 0].max(), bounds[:, 1].min()
+    if lo_max <= hi_min:
+        tail = np.flatnonzero((x < lo_max) | (x > hi_min))
+        xt, yt = xs[tail], ys[tail]
+        s1, sxx, sxy = s1 - float(xt.sum()), sxx - dot(xt, xt), sxy - dot(xt, yt)
+    else:
+        xt, yt = xs, ys
+        s1 = sxx = sxy = 0.0
+    X = np.empty((len(bounds), xt.size))
+    for k, (lo, hi) in enumerate(bounds):
+        # clip(x - c, lo - c, hi - c) == clip(x, lo, hi) - c: subtracting c keeps the order of every pair
+        np.clip(xt, lo - cx, hi - cx, out=X[k])
+    s1 = s1 + X.sum(axis=1)
+    sxx = sxx + np.einsum("ij,ij->i", X, X)
+    sxy = sxy + np.einsum("ij,j->i", X, yt)
+    out = np.empty((len(bounds), 6))
+    out[:, 0] = n
+    out[:, 1] = cx + s1 / n
+    out[:, 2] = cy + sy / n
+    out[:, 3] = np.maximum(sxx - s1 * s1 / n, 0.0)
+    out[:, 4] = max(syy - sy * sy / n, 0.0)
+    out[:, 5] = sxy - s1 * sy / n
+    return out
+
+
+def _monotone(p: np.ndarray, space: str, kind: str) -> bool:
+    """Whether the fit space's x is a monotone function of the prediction over ``p`` (the identity, or a
+    reciprocal of values of one sign), so that clipping commutes with it."""
+    if (space == "depth") == (kind != "disparity"):
+        return True
+    return bool(p.min() > 0 or p.max() < 0)
+
+
 def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
     """(stats[E, W, S, 6], gt_std[E], left_out[E, S]) for one frame; rows of zeros where a combination has no
-    pixel; ``left_out``: pixels of the fit region whose prediction (in the fit space) is not finite."""
+    pixel; ``left_out``: pixels of the fit region whose prediction (in the fit space, after any winsorisation)
+    is not finite.
+
+    Every eroded mask lies inside the mask: the pixels of each erosion are picked from the list of the mask's
+    pixels with GT > 0 (row-major, as boolean indexing of the frame picks them), all erosions from one
+    bit-packed pass (:func:`orchardgen.calib.data.eroded_at`). In a fit space whose x is monotone in the
+    prediction, the winsorisation clips x at the percentiles' own x (clipping commutes with a monotone map,
+    bit for bit), so each space is converted once per erosion, not once per winsorisation."""
     E, Wn, S = len(grid.erosion), len(grid.winsor), len(grid.spaces)
     out = np.zeros((E, Wn, S, 6))
     std = np.zeros(E)
     left = np.zeros((E, S), dtype=np.int64)
     qs = sorted({q for pair in grid.winsor for q in pair})
-    # Every eroded mask lies inside the mask: the pixels of each erosion are picked from the list of the
-    # mask's pixels with GT > 0 (row-major, as boolean indexing of the frame picks them), so the frame-sized
-    # work is one erosion per radius.
+    pos = {q: i for i, q in enumerate(qs)}
     labels_mask = np.ascontiguousarray(cdata.label_mask(f.labels, mask))
     idx, gt0 = cdata.scored_index(f, mask)  # the pixels of labels_mask & (gt > 0), row-major
     pred0 = f.pred.reshape(-1)[idx]
     fin0 = np.isfinite(pred0)
-    for ei, r in enumerate(grid.erosion):
-        if r <= 0:
-            keep = None
+    keeps = cdata.eroded_at(labels_mask, grid.erosion, idx)
+    for ei, keep in enumerate(keeps):
+        if keep is None:
             n_region = idx.size
             m = fin0
         else:
-            keep = cdata.eroded(labels_mask, r).ravel()[idx]
             n_region = int(np.count_nonzero(keep))
             m = keep & fin0
         left[ei] = n_region - int(np.count_nonzero(m))
@@ -94,15 +145,24 @@ def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
         p = pred0[m].astype(np.float64)
         g = gt0[m].astype(np.float64)
         std[ei] = g.std()
-        pct = dict(zip(qs, np.percentile(p, qs)))
-        P = np.empty((Wn, p.size))  # (W, n)
-        for wi, (lo, hi) in enumerate(grid.winsor):
-            np.clip(p, pct[lo], pct[hi], out=P[wi])
+        pct = cdata.percentiles(p, qs)
         for si, space in enumerate(grid.spaces):
+            x, y = cdata.to_space(p, g, space, kind)
+            if _monotone(p, space, kind) and np.isfinite(x).all() and np.isfinite(y).all():
+                tx, _ = cdata.to_space(pct, pct, space, kind)
+                lo = np.array([tx[pos[a]] for a, _ in grid.winsor])
+                hi = np.array([tx[pos[b]] for _, b in grid.winsor])
+                left[ei, si] = n_region - y.size
+                out[ei, :, si] = _clipped_stats(x, y, np.stack([np.minimum(lo, hi), np.maximum(lo, hi)], axis=1))
+                continue
+            # The general case (a prediction of either sign under a reciprocal, or a value that is not finite
+            # in this space): clip, convert each row, and leave out a pixel not finite in any row.
+            P = np.empty((Wn, p.size))
+            for wi, (a, b) in enumerate(grid.winsor):
+                np.clip(p, pct[pos[a]], pct[pos[b]], out=P[wi])
             x, y = cdata.to_space(P, g, space, kind)
-            if not (np.isfinite(x).all() and np.isfinite(y).all()):  # (the common case checked in one pass)
-                ok = np.isfinite(x).all(axis=0) & np.isfinite(y)
-                x, y = x[:, ok], y[ok]
+            ok = np.isfinite(x).all(axis=0) & np.isfinite(y)
+            x, y = x[:, ok], y[ok]
             left[ei, si] = n_region - y.size
             if y.size:
                 out[ei, :, si] = _stats(x, y)
@@ -179,29 +239,36 @@ def _val_pass(args):
                 g = g_all
             if g.size == 0:
                 continue
+            # αx + β at the worse end of the frame's x range: where it is positive (and above the reciprocal's
+            # overflow), it is so at every pixel (rounding is monotone), and the line's depths need no check.
             a, b = alphas[idx], betas[idx]
+            low = np.minimum(a * x.min() + b, a * x.max() + b)
             if space == "depth":
-                exact = (a * x.min() + b > 0) & (a * x.max() + b > 0)
+                exact = low > 0
                 if exact.any():
                     acc = Accumulator.of(x, g)
                     r = acc.my - a * acc.mx - b
                     e2 = np.maximum(acc.cyy - 2 * a * acc.cxy + a * a * acc.cxx + acc.w * r * r, 0.0)
                     sse[idx[exact]] += e2[exact]
-                idx = idx[~exact]
+                idx, low = idx[~exact], low[~exact]
+            safe = low > TINY
             # A few lines at a time, so that each (lines, pixels) block stays in the cache across the passes
             # below (each line's sums are the same whatever the block).
             rows = max(1, min(48, CHUNK_VALUES // max(1, g.size)))
-            for chunk in (idx[i:i + rows] for i in range(0, idx.size, rows)):
-                v = alphas[chunk, None] * x[None, :] + betas[chunk, None]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    d = v if space == "depth" else np.reciprocal(v, out=v)
-                ok = np.isfinite(d) & (d > 0)
-                n_ok = ok.sum(axis=1)
-                if n_ok.sum() < ok.size:
-                    d[~ok] = floor
-                d -= g[None, :]
-                sse[chunk] += np.einsum("ij,ij->i", d, d)
-                invalid[chunk] += g.size - n_ok
+            for group, checked in ((idx[safe], False), (idx[~safe], True)):
+                for chunk in (group[i:i + rows] for i in range(0, group.size, rows)):
+                    v = alphas[chunk, None] * x[None, :]
+                    v += betas[chunk, None]
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        d = v if space == "depth" else np.reciprocal(v, out=v)
+                    if checked:
+                        ok = np.isfinite(d) & (d > 0)
+                        n_ok = ok.sum(axis=1)
+                        if n_ok.sum() < ok.size:
+                            d[~ok] = floor
+                        invalid[chunk] += g.size - n_ok
+                    d -= g[None, :]
+                    sse[chunk] += np.einsum("ij,ij->i", d, d)
         for c in range(C):
             scores[c].add_sums(float(sse[c]), n_f, int(invalid[c]))
         if uncal:
