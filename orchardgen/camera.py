@@ -118,21 +118,31 @@ def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """OpenCV camera-to-world 4×4 for a camera at ``position`` looking at ``target`` (image up ≈ ``up``)."""
     p = np.asarray(position, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - p
-    z /= np.linalg.norm(z)
+    z /= norm3(z)
     up = np.asarray(up, dtype=np.float64)
-    x = _cross(z, up)
-    if np.linalg.norm(x) < 1e-9:  # looking straight up or down: pick any right vector
-        x = _cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = _cross(z, x)
+    x = cross3(z, up)
+    if norm3(x) < 1e-9:  # looking straight up or down: pick any right vector
+        x = cross3(z, [0.0, 1.0, 0.0])
+    x /= norm3(x)
+    y = cross3(z, x)
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, p
     return m
 
 
-def _cross(a, b) -> np.ndarray:
+def norm3(v) -> float:
+    """The length of a 3-vector, the same on every machine: the squares summed in order in plain floats.
+    (np.linalg.norm goes through the BLAS dot product, whose kernel depends on the CPU: some fuse the
+    multiply-adds, some do not, and the last bit differs; the procedural trees, rounded to 0.1 µm and cut
+    into steps, then differ too.)"""
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
+    return math.sqrt(x * x + y * y + z * z)
+
+
+def cross3(a, b) -> np.ndarray:
     """np.cross of two 3-vectors (the same products and differences, so the same bits), 10x faster."""
-    (a0, a1, a2), (b0, b1, b2) = a, b
+    (a0, a1, a2) = a.tolist() if isinstance(a, np.ndarray) else a
+    (b0, b1, b2) = b.tolist() if isinstance(b, np.ndarray) else b
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dtype=np.float64)
 
 

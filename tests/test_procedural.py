@@ -102,3 +102,33 @@ def test_generate_bad_arguments(cli, tmp_path):
     res = cli("trees", "generate", "--arch", "envy", "--count", "0", "--out", tmp_path)
     assert res.exit_code == 2
     assert list(tmp_path.iterdir()) == []
+
+
+def test_lengths_do_not_depend_on_the_blas_kernel():
+    """The generator's vector lengths are summed in order in plain floats. Through the BLAS dot product
+    (np.linalg.norm) they depended on the CPU: for this vector a kernel that fuses the multiply-adds gives
+    1.173155573655941 and one that does not 1.1731555736559411, and the tiny trees of seed 5
+    (tests/data/tiny_dataset.toml) came out different on the two kinds of machine."""
+    import math
+
+    from orchardgen.camera import norm3
+
+    v = [0.903, 0.094, -0.743]
+    assert norm3(np.array(v)) == norm3(v) == math.sqrt(0.903 * 0.903 + 0.094 * 0.094 + 0.743 * 0.743)
+    assert norm3(v) == 1.1731555736559411
+    d = np.array([3.0, -4.0, 12.0])
+    assert norm3(d) == float(np.linalg.norm(d)) == 13.0
+
+
+def test_generated_trees_read_back_as_the_same_tree():
+    """The builders keep np.cross's operations (camera.cross3) and numpy's row norms; every tree of a
+    sample regenerates its canonical text, and through the document check (a file read back) it is the same
+    tree."""
+    for arch, seed, index in (("envy", 3, 1), ("ufo", 3, 2), ("tiny", 5, 0)):
+        t = generate(arch, seed, index)
+        text = model.dumps(t)
+        back = model.loads(text)
+        assert model.dumps(back) == text
+        for f in ("ids", "kind", "parent", "start", "end", "radius_start", "radius_end"):
+            np.testing.assert_array_equal(getattr(back, f), getattr(t, f))
+        assert back.part == t.part and back.source == t.source

@@ -90,7 +90,7 @@ def _offset(seed: int, camera_set: str, shot: int, offset_max: float) -> np.ndar
         return np.zeros(3)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(name_key(camera_set), shot)))
     d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
+    d /= camera.norm3(d)
     return d * rng.uniform(0.0, offset_max)
 
 
@@ -98,7 +98,7 @@ def away_from_tree(position, target) -> np.ndarray | None:
     """The horizontal unit vector from the target's vertical axis through ``position`` (None on the axis)."""
     d = np.asarray(position, dtype=np.float64) - np.asarray(target, dtype=np.float64)
     d[2] = 0.0
-    n = float(np.linalg.norm(d))
+    n = camera.norm3(d)
     return d / n if np.isfinite(n) and n > 1e-9 else None
 
 
@@ -280,22 +280,23 @@ def expand(cs: CameraSet, seed: int, lenses: CameraLenses | None = None) -> list
     shot = 0
     group = -1
     base = 0  # the first position of the generator
-    for g in cs.shots:
-        last_group_key = None
-        for pos, target, gi, k, local in _rigs(g):
-            where = f"camera_sets.{cs.name}: shot {shot}"
-            away = None
-            if g.offset_mode == "away" or g.orientation == "reference":
-                with np.errstate(all="ignore"):
+    # Every pose is computed with numpy's floating-point warnings off and then checked (check_pose): a
+    # position on the target or a huge coordinate is a one-line error, not a warning.
+    with np.errstate(all="ignore"):
+        for g in cs.shots:
+            last_group_key = None
+            for pos, target, gi, k, local in _rigs(g):
+                where = f"camera_sets.{cs.name}: shot {shot}"
+                away = None
+                if g.offset_mode == "away" or g.orientation == "reference":
                     away = away_from_tree(pos, target)
-                if away is None:
-                    raise InputError(f"{where}: the camera at {[float(v) for v in pos]} stands on the tree's"
-                                     " vertical axis: no direction away from the tree")
-            if g.offset_mode == "away":
-                off = _away_offset(seed, cs.name, base + local, g.offset_max, away)
-            else:
-                off = _offset(seed, cs.name, shot, g.offset_max)
-            with np.errstate(all="ignore"):
+                    if away is None:
+                        raise InputError(f"{where}: the camera at {[float(v) for v in pos]} stands on the tree's"
+                                         " vertical axis: no direction away from the tree")
+                if g.offset_mode == "away":
+                    off = _away_offset(seed, cs.name, base + local, g.offset_max, away)
+                else:
+                    off = _offset(seed, cs.name, shot, g.offset_max)
                 if g.orientation == "reference":
                     rig = np.eye(4)
                     rig[:3, :3] = reference_rotation(away, g.pitch_down_deg)
@@ -308,29 +309,31 @@ def expand(cs: CameraSet, seed: int, lenses: CameraLenses | None = None) -> list
                         rig[:3, :3] = rig[:3, :3] @ jit[1]
                 else:
                     rig = look_at(pos + off, target)
-            check_pose(rig, where, pos + off, target)
-            right = rig[:3, 0]
-            if gi is None:
-                group += 1
-            elif (id(g), pos[2], gi) != last_group_key:
-                group += 1
-                last_group_key = (id(g), pos[2], gi)
-            if g.type == "multiview":
-                names = [(str(2 * k), -0.5), (str(2 * k + 1), 0.5)]
-            elif g.stereo_baseline > 0:
-                names = ([("c", 0.0)] if g.stereo_centre else []) + [("l", -0.5), ("r", 0.5)]
-            else:
-                names = [("c", 0.0)]
-            for name, side in names:
-                m = rig.copy()
-                m[:3, 3] += right * side * g.stereo_baseline
-                if not camera.is_rigid(m, tol=1e-6):
-                    raise InputError(f"camera_sets.{cs.name}: shot {shot} view {name}: the stereo view's pose"
-                                     " is not finite")
-                views.append(View(camera_set=cs.name, shot=shot, view=name, group=group, cam2world=m, lens=lens,
-                                  box=cs.box, fisheye=fish, position=base + local))
-            shot += 1
-        base += positions_of(g)
+                check_pose(rig, where, pos + off, target)
+                right = rig[:3, 0]
+                if gi is None:
+                    group += 1
+                elif (id(g), pos[2], gi) != last_group_key:
+                    group += 1
+                    last_group_key = (id(g), pos[2], gi)
+                if g.type == "multiview":
+                    names = [(str(2 * k), -0.5), (str(2 * k + 1), 0.5)]
+                elif g.stereo_baseline > 0:
+                    names = ([("c", 0.0)] if g.stereo_centre else []) + [("l", -0.5), ("r", 0.5)]
+                else:
+                    names = [("c", 0.0)]
+                for name, side in names:
+                    m = rig.copy()
+                    m[:3, 3] += right * side * g.stereo_baseline
+                    # The rig is a checked rigid pose and m differs from it in its translation only: m is rigid
+                    # exactly when that translation is finite (camera.is_rigid of m, without its cost).
+                    if not np.isfinite(m[:3, 3]).all():
+                        raise InputError(f"camera_sets.{cs.name}: shot {shot} view {name}: the stereo view's pose"
+                                         " is not finite")
+                    views.append(View(camera_set=cs.name, shot=shot, view=name, group=group, cam2world=m, lens=lens,
+                                      box=cs.box, fisheye=fish, position=base + local))
+                shot += 1
+            base += positions_of(g)
     return views
 
 

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from orchardgen.camera import norm3  # (lengths the same on every machine)
 from orchardgen.errors import InputError, parse_json, read_text
 from orchardgen.trees.model import KINDS, Tree, from_arrays
 
@@ -217,7 +218,7 @@ def import_lpy(path) -> ImportResult:
         O = O / on[:, None]
         loc = locations.get(part, {}) if isinstance(locations.get(part), dict) else {}
         p_start = _vec(path, f"branch_locations[{part!r}].start", loc["start"]) - origin if "start" in loc else C[0]
-        if len(C) > 1 and np.linalg.norm(C[-1] - p_start) < np.linalg.norm(C[0] - p_start):
+        if len(C) > 1 and norm3(C[-1] - p_start) < norm3(C[0] - p_start):
             C, O, R, L = C[::-1], O[::-1], R[::-1], L[::-1]
             recs = recs[::-1]
         m = len(C)
@@ -231,7 +232,7 @@ def import_lpy(path) -> ImportResult:
             p_end = (_vec(path, f"branch_locations[{part!r}].end", loc["end"]) - origin
                      if "end" in loc else C[0] + O[0])
             T = (p_end - p_start)[None, :]
-            if np.linalg.norm(T) < 1e-12:
+            if norm3(T[0]) < 1e-12:
                 T = O.copy()
             step = L.copy()
         T = T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-30)
@@ -246,7 +247,7 @@ def import_lpy(path) -> ImportResult:
 
         base = len(kinds)
         if part == trunk_part and collar == "dropped":
-            gap = float(np.linalg.norm(s[0]))
+            gap = norm3(s[0])
             if gap >= 1e-3:
                 kinds.append(kind); parts.append(part); parents.append(-1)
                 starts.append(np.zeros(3)); ends.append(s[0].copy()); radii.append(radius[0])

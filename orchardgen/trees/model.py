@@ -203,6 +203,12 @@ def from_document(doc, path="<memory>") -> Tree:
     if not cyls:
         raise InputError(f"{path}: cylinders: must not be empty")
 
+    fast = _cylinders_checked(cyls)
+    if fast is not None:
+        ids, kind, parts, parent, start, end, r0, r1 = fast
+        return Tree(tree_id=tree_id, architecture=doc["architecture"], ids=ids, kind=kind, part=parts,
+                    parent=parent, start=start, end=end, radius_start=r0, radius_end=r1, source=doc["source"])
+    # Something is wrong (or unusual): the cylinders are checked one by one, the first problem named.
     n = len(cyls)
     ids = np.empty(n, dtype=np.int64)
     kind = np.empty(n, dtype=np.uint8)
@@ -265,6 +271,49 @@ def from_document(doc, path="<memory>") -> Tree:
                 source=doc["source"])
 
 
+_CYLINDER_KEYS = ("id", "kind", "part", "parent", "start", "end", "radius_start", "radius_end")
+
+
+def _cylinders_checked(cyls: list):
+    """The arrays :func:`from_document` makes of a cylinder list, when every check it makes there passes here,
+    on whole columns (about 5x faster for a tree file); None when one fails or a value is of an unusual type
+    (an int subclass, say), and the one-by-one checks then decide."""
+    try:
+        cols = list(zip(*[[c[k] for k in _CYLINDER_KEYS] for c in cyls]))
+    except (TypeError, KeyError):
+        return None
+    ids, kinds, parts, parents, starts, ends, r0s, r1s = cols
+    n = len(ids)
+    number = (int, float)
+    if not (all(type(i) is int for i in ids) and all(type(k) is str and k in KINDS for k in kinds)
+            and all(type(p) is str for p in parts) and all(p is None or type(p) is int for p in parents)
+            and all(type(v) is list and len(v) == 3 and type(v[0]) in number and type(v[1]) in number
+                    and type(v[2]) in number for vs in (starts, ends) for v in vs)
+            and all(type(r) in number for rs in (r0s, r1s) for r in rs)):
+        return None
+    index_of = {i: row for row, i in enumerate(ids)}
+    if len(index_of) != n or not all(p is None or p in index_of for p in parents):
+        return None
+    try:
+        start, end = np.array(starts, dtype=np.float64), np.array(ends, dtype=np.float64)
+        r0, r1 = np.array(r0s, dtype=np.float64), np.array(r1s, dtype=np.float64)
+        id_array = np.array(ids, dtype=np.int64)
+    except OverflowError:
+        return None
+    parent = np.array([-1 if p is None else index_of[p] for p in parents], dtype=np.int64)
+    kind = np.array([KINDS[k] for k in kinds], dtype=np.uint8)
+    if not (np.isfinite(start).all() and np.isfinite(end).all() and np.isfinite(r0).all() and np.isfinite(r1).all()
+            and (r0 > 0).all() and (r1 > 0).all() and (np.sqrt(np.add.reduce((end - start) ** 2, axis=1)) > 0).all()
+            and not (parent == np.arange(n)).any() and (kind == KINDS["trunk"]).any()):
+        return None
+    if not (parent < np.arange(n)).all():  # else every chain of parents descends: no cycle
+        try:
+            _check_acyclic("<memory>", parent)
+        except InputError:
+            return None
+    return id_array, kind, list(parts), parent, start, end, r0, r1
+
+
 def _check_acyclic(path, parent: np.ndarray) -> None:
     """Raise if following parents from any cylinder comes back to it."""
     n = parent.shape[0]
@@ -297,15 +346,16 @@ def _num(x: float) -> float | int:
     return round(float(x), DECIMALS)
 
 
+def to_document_header(tree: Tree) -> dict:
+    """The document of :func:`to_document` without its cylinders."""
+    return {"schema": SCHEMA, "tree_id": tree.tree_id, "architecture": tree.architecture, "units": "m",
+            "frame": dict(FRAME), "source": tree.source}
+
+
 def to_document(tree: Tree) -> dict:
     ids = tree.ids
     return {
-        "schema": SCHEMA,
-        "tree_id": tree.tree_id,
-        "architecture": tree.architecture,
-        "units": "m",
-        "frame": dict(FRAME),
-        "source": tree.source,
+        **to_document_header(tree),
         "cylinders": [
             {
                 "id": int(ids[i]),
@@ -323,12 +373,35 @@ def to_document(tree: Tree) -> dict:
 
 
 def dumps(tree: Tree) -> str:
-    """Canonical JSON text: header keys indented, one cylinder per line, trailing newline."""
-    doc = to_document(tree)
-    cyls = doc.pop("cylinders")
+    """Canonical JSON text: header keys indented, one cylinder per line, trailing newline. Each cylinder's
+    line is what ``json.dumps`` makes of its record in :func:`to_document` (floats as ``repr``), written
+    directly (one format per line, not one encoder call per record)."""
+    doc = to_document_header(tree)
     head = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
-    body = ",\n".join("    " + json.dumps(c, separators=(", ", ": "), allow_nan=False) for c in cyls)
-    return head[:-2] + ',\n  "cylinders": [\n' + body + "\n  ]\n}\n"
+    ids = tree.ids.tolist()
+    parents = ["null" if p < 0 else str(ids[p]) for p in tree.parent.tolist()]
+    nums = np.concatenate([tree.start, tree.end, tree.radius_start[:, None], tree.radius_end[:, None]], axis=1)
+    flat = nums.ravel()
+    # round(v, DECIMALS) is v itself where v is already the double nearest a multiple of 10^-DECIMALS (a tree
+    # made by from_arrays, or read from a file: that is what np.round gives back unchanged) and small enough
+    # (|v| < 1e6) that no two such multiples share a double: only the others are rounded one by one.
+    done = (np.round(flat, DECIMALS) == flat) & (np.abs(flat) < 1e6)
+    flat = flat.tolist()
+    if not done.all():
+        for k in np.flatnonzero(~done).tolist():
+            flat[k] = round(flat[k], DECIMALS)
+    # Every number as json.dumps writes it (its repr), all in one call: "[a, b, ...]" split at ", ".
+    flat = json.dumps(flat, allow_nan=False)[1:-1].split(", ")
+    nums = [flat[k:k + 8] for k in range(0, len(flat), 8)]
+    names = {}
+    lines = []
+    for i, (k, part, par, v) in enumerate(zip(tree.kind.tolist(), tree.part, parents, nums)):
+        name = names.get(part)
+        if name is None:
+            name = names[part] = json.dumps(part)
+        lines.append(f'    {{"id": {ids[i]}, "kind": "{KIND_NAMES[k]}", "part": {name}, "parent": {par}, "start": [{v[0]},'
+                     f' {v[1]}, {v[2]}], "end": [{v[3]}, {v[4]}, {v[5]}], "radius_start": {v[6]}, "radius_end": {v[7]}}}')
+    return head[:-2] + ',\n  "cylinders": [\n' + ",\n".join(lines) + "\n  ]\n}\n"
 
 
 def save(tree: Tree, path) -> None:

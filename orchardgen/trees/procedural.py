@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from orchardgen.camera import cross3, norm3
 from orchardgen.errors import InputError
 from orchardgen.trees.model import KINDS, Tree, from_arrays
 
@@ -44,22 +45,19 @@ class _Builder:
         """Add the cylinders of one polyline (m+1 points → m cylinders); return their rows."""
         self.counters[prefix] = self.counters.get(prefix, 0) + 1
         name = f"{prefix}_{self.counters[prefix]}"
-        seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        seg = _row_norms(np.diff(points, axis=0))
         s = np.concatenate([[0.0], np.cumsum(seg)])
         total = s[-1]
         radius = r_base + (r_tip - r_base) * s / total
-        rows = []
-        for i in range(len(points) - 1):
-            row = len(self.kind)
-            self.kind.append(KINDS[kind])
-            self.part.append(name)
-            self.parent.append(parent_row if i == 0 else row - 1)
-            self.start.append(points[i])
-            self.end.append(points[i + 1])
-            self.r0.append(radius[i])
-            self.r1.append(radius[i + 1])
-            rows.append(row)
-        return rows
+        m, row = len(points) - 1, len(self.kind)
+        self.kind.extend([KINDS[kind]] * m)
+        self.part.extend([name] * m)
+        self.parent.extend([parent_row, *range(row, row + m - 1)])  # the first on its parent, then a chain
+        self.start.extend(points[:-1])
+        self.end.extend(points[1:])
+        self.r0.extend(radius[:-1])
+        self.r1.extend(radius[1:])
+        return list(range(row, row + m))
 
     def tree(self, tree_id: str, arch: str, source: dict) -> Tree:
         architecture = arch if arch in ("envy", "ufo") else "other"
@@ -68,9 +66,18 @@ class _Builder:
                            radius_end=self.r1, source=source)
 
 
+# Lengths come from orchardgen.camera.norm3 (the same on every machine, unlike the BLAS dot product behind
+# np.linalg.norm of a vector), cross products from orchardgen.camera.cross3 (np.cross's operations, without its
+# overhead: a tree makes some 40,000 calls), and row lengths from the helper below.
+
+def _row_norms(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(a, axis=1)`` of float64 rows: the root of the row sums of the squares."""
+    return np.sqrt(np.add.reduce(a * a, axis=1))
+
+
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
+    return v / norm3(v)
 
 
 def _polyline(rng, origin, direction, length: float, step: float, bend: float = 0.0,
@@ -81,24 +88,31 @@ def _polyline(rng, origin, direction, length: float, step: float, bend: float = 
     m = max(1, int(np.ceil(length / step - 1e-9)))
     steps = np.full(m, step)
     steps[-1] = length - step * (m - 1)
-    d = _unit(direction)
-    pts = [np.asarray(origin, dtype=np.float64)]
-    turn = rng.normal(0.0, 1.0, size=(m, 3))
-    # Smooth the turn sequence so the axis curves rather than zig-zags.
+    d = _unit(direction).tolist()
+    p = np.asarray(origin, dtype=np.float64).tolist()
+    turn = rng.normal(0.0, 1.0, size=(m, 3)).tolist()
+    # Smooth the turn sequence so the axis curves rather than zig-zags. (Per component in Python floats: the
+    # same operations as on 3-vectors, a tenth of the time.)
     for i in range(1, m):
-        turn[i] = 0.7 * turn[i - 1] + 0.3 * turn[i]
-    for i in range(m):
-        d = d + turn[i] * bend * steps[i]
-        if pull is not None:
-            d = d + (_unit(pull) - d) * min(1.0, pull_gain * steps[i])
-        d = _unit(d)
-        pts.append(pts[-1] + d * steps[i])
-    return np.array(pts)
+        turn[i] = [0.7 * a + 0.3 * b for a, b in zip(turn[i - 1], turn[i])]
+    toward = None if pull is None else _unit(pull).tolist()
+    pts = np.empty((m + 1, 3))
+    pts[0] = p
+    for i, s in enumerate(steps.tolist()):
+        d = [x + t * bend * s for x, t in zip(d, turn[i])]
+        if toward is not None:
+            g = min(1.0, pull_gain * s)
+            d = [x + (w - x) * g for x, w in zip(d, toward)]
+        n = norm3(d)
+        d = [x / n for x in d]
+        p = [a + x * s for a, x in zip(p, d)]
+        pts[i + 1] = p
+    return pts
 
 
 def _point_on(points: np.ndarray, t: float) -> tuple[np.ndarray, int, np.ndarray]:
     """Point at arc-length fraction ``t`` of a polyline, the segment index it lies on, and the tangent."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    seg = _row_norms(np.diff(points, axis=0))
     s = np.concatenate([[0.0], np.cumsum(seg)])
     target = np.clip(t, 0.0, 1.0) * s[-1]
     i = int(np.clip(np.searchsorted(s, target, side="right") - 1, 0, len(seg) - 1))
@@ -111,8 +125,8 @@ def _perpendicular(rng, tangent: np.ndarray, lift: float, plane_bias: float) -> 
     by ``plane_bias`` (0: any azimuth, 1: in the plane)."""
     a = rng.uniform(0, 2 * np.pi)
     helper = np.array([0.0, 1.0, 0.0]) if abs(tangent[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = _unit(np.cross(tangent, helper))
-    v = np.cross(tangent, u)
+    u = _unit(cross3(tangent, helper))
+    v = cross3(tangent, u)
     d = np.cos(a) * u + np.sin(a) * v
     d[1] *= 1.0 - plane_bias
     d[2] += lift
@@ -127,7 +141,7 @@ def _spur(b: _Builder, rng, parent_pts, parent_rows, t, *, step, length_range, l
     pts = _polyline(rng, p, d, length, step, bend=0.6)
     if y_limit is not None:
         pts[:, 1] = np.clip(pts[:, 1], -y_limit, y_limit)
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-4])
+        keep = np.concatenate([[True], _row_norms(np.diff(pts, axis=0)) > 1e-4])
         pts = pts[keep]
         if len(pts) < 2:
             return
@@ -158,7 +172,7 @@ def _envy(rng) -> _Builder:
         pts = _polyline(rng, p, d, horiz, 0.05, bend=0.12, pull=[side, 0, 0.35], pull_gain=0.15)
         pts[:, 0] = np.clip(pts[:, 0], -1.95, 1.95)
         pts[:, 1] = np.clip(pts[:, 1], -y_lim + 0.05, y_lim - 0.05)
-        pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3])]
+        pts = pts[np.concatenate([[True], _row_norms(np.diff(pts, axis=0)) > 1e-3])]
         r_here = r_trunk0 + (0.005 - r_trunk0) * frac
         rows = b.axis("branch", "branch", pts, min(0.011, 0.75 * r_here + 0.002), 0.0035, trunk[i])
         scaffolds.append((pts, rows))
@@ -178,7 +192,7 @@ def _envy(rng) -> _Builder:
     for t in np.arange(0.12, 0.97, 0.035):
         _spur(b, rng, trunk_pts, trunk, t + rng.uniform(-0.01, 0.01), **spur_kw)
     for pts, rows in scaffolds + shoots:
-        total = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+        total = _row_norms(np.diff(pts, axis=0)).sum()
         n = max(1, int(total / 0.1))
         for t in (np.arange(n) + rng.uniform(0.3, 0.7, size=n)) / n:
             _spur(b, rng, pts, rows, t, **spur_kw)
@@ -205,7 +219,7 @@ def _ufo(rng) -> _Builder:
     xs = np.linspace(0.3, run - 0.1, n_shoots) + rng.uniform(-0.03, 0.03, n_shoots)
     shoots = []
     for x in xs:
-        i = int(np.argmin(np.linalg.norm(trunk_pts[:-1] - [x, 0, z_trunk], axis=1)))
+        i = int(np.argmin(_row_norms(trunk_pts[:-1] - [x, 0, z_trunk])))
         p = trunk_pts[i]
         d = np.array([rng.uniform(-0.08, 0.08), rng.uniform(-0.05, 0.05), 1.0])
         pts = _polyline(rng, p, d, rng.uniform(1.8, 2.3), 0.02, bend=0.1, pull=[0, 0, 1], pull_gain=0.3)
@@ -224,7 +238,7 @@ def _ufo(rng) -> _Builder:
     spur_kw = dict(step=0.01, length_range=(0.05, 0.14), lift=0.4, plane_bias=0.5, y_limit=None,
                    r_base_range=(0.0045, 0.0065))
     for pts, rows in shoots + tertiary:
-        total = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+        total = _row_norms(np.diff(pts, axis=0)).sum()
         n = max(1, int(total / 0.135))
         for t in (np.arange(n) + rng.uniform(0.3, 0.7, size=n)) / n:
             _spur(b, rng, pts, rows, t, **spur_kw)
