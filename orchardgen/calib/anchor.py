@@ -25,7 +25,8 @@ import numpy as np
 
 from orchardgen.calib import data as cdata
 from orchardgen.calib import provenance
-from orchardgen.calib.fit import AVERAGING, CUT_NOTE, FitSpec, check_floor, map_shards, split_entries, fit_values
+from orchardgen.calib.fit import (AVERAGING, CUT_NOTE, FitSpec, check_floor, fit_values, map_shards, rows_of,
+                                  split_entries)
 from orchardgen.depth import by_part, join
 from orchardgen.depth.metrics import RMSE
 from orchardgen.lsq import Accumulator
@@ -194,7 +195,8 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
     depth = cdata.check_depth_kinds(data_dir, ps, train + val, spec.depth_kind, "anchor sweep")
     cov = join.coverage(ps, train + val)
     cov.warn()
-    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs)
+    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs,
+                    rows_of(train))
     trunk = Accumulator.sum(p[0] for p in p1)
     box = Accumulator.sum(p[1] for p in p1)
     shots = {}
@@ -206,7 +208,8 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
     if box.w == 0:
         raise InputError(f"--pred {pred_name}: no train frame shows the box (use camera sets with box = true)")
     strat = strategies(trunk, box, shots, lambdas)
-    p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs)
+    p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs,
+                    rows_of(val))
     res = {k: RMSE(spec.floor) for k in strat}
     cuts = {k: by_part.CutErrors(spec.floor) for k in strat}
     fallback = 0

@@ -13,7 +13,7 @@ import numpy as np
 from orchardgen.depth import by_part, join, metrics
 from orchardgen.calib import data as cdata
 from orchardgen.calib import provenance
-from orchardgen.calib.fit import check_floor, map_shards, split_entries
+from orchardgen.calib.fit import check_floor, map_shards, rows_of, split_entries
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
 
@@ -61,7 +61,8 @@ def _metric_set(data_dir, name: str, option: str) -> PredictionSet:
 
 def _score(data_dir, ps, entries, mask, lo, hi, floor, depth_kind, jobs, only=None):
     parts = map_shards(_pass, [(str(data_dir), ps.name, e, mask, lo, hi, floor, depth_kind,
-                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs)
+                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs,
+                       rows_of(entries))
     acc = metrics.MetricAccumulator(floor)
     for p in parts:
         acc.merge(p[0])

@@ -67,21 +67,30 @@ def fit_values(f: cdata.FramePair, spec: FitSpec, kind: str):
 _POOLS: dict[int, ProcessPoolExecutor] = {}
 
 
-def map_shards(fn, items, jobs: int):
+def map_shards(fn, items, jobs: int, weights=None):
     """``[fn(i) for i in items]``, over ``jobs`` processes when there is more than one item. The processes
     (spawned: nothing is forked) are started once and kept for the passes that follow (a fit's two passes,
-    a sweep's train and validation passes), so that their start and imports are paid once per command."""
+    a sweep's train and validation passes), so that their start and imports are paid once per command.
+    ``weights`` (e.g. each shard's rows): the heaviest items are started first, so that no large shard is
+    left to one worker at the end; results (and the first error) come in the order of ``items``."""
     if jobs <= 1 or len(items) <= 1:
         return [fn(i) for i in items]
     pool = _POOLS.get(jobs)
     if pool is None:
         pool = _POOLS[jobs] = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+    order = range(len(items)) if weights is None else sorted(range(len(items)), key=lambda i: -weights[i])
     try:
-        return list(pool.map(fn, items))
+        futures = {i: pool.submit(fn, items[i]) for i in order}
+        return [futures[i].result() for i in range(len(items))]
     except BaseException:
         _POOLS.pop(jobs, None)  # a worker that died (or an interrupt) leaves the pool unusable
         pool.shutdown(wait=False, cancel_futures=True)
         raise
+
+
+def rows_of(entries) -> list[int]:
+    """Each shard entry's rows: the :func:`map_shards` weights of a pass over those shards."""
+    return [int(e.get("rows") or 0) for e in entries]
 
 
 @dataclass
@@ -360,7 +369,8 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
         raise InputError(f"{data_dir}: no shards in the train split {spec.train_split!r}")
     depth = cdata.check_depth_kinds(data_dir, ps, entries, spec.depth_kind, "calibrate fit")
     cov = join.coverage(ps, entries)  # `calibrate fit` warns from the document (frames.missing_prediction)
-    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, val_split) for e in entries], jobs)
+    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, val_split) for e in entries], jobs,
+                    rows_of(entries))
     glob = Accumulator.sum(p["global"] for p in p1)
     shots = _merge_dicts(p1, "per_shot")
     trees = _merge_dicts(p1, "per_tree")
@@ -384,9 +394,10 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
                 again[e["task_id"]] = ids
         redo = [(str(data_dir), pred_name, e, spec, fits, again[e["task_id"]]) for e in entries
                 if e["task_id"] in again]
-        p2 += map_shards(_pass2, redo, jobs)
+        p2 += map_shards(_pass2, redo, jobs, [len(r[-1]) for r in redo])
     else:
-        p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, fits, None) for e in entries], jobs)
+        p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, fits, None) for e in entries], jobs,
+                        rows_of(entries))
     gl, ps_, psk, pt, un = (_merge_dicts(p2, k) for k in ("global", "per_shot", "per_shot_keys", "per_tree", "uncal"))
 
     tr, va = spec.train_split, val_split

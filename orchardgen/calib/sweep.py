@@ -24,7 +24,7 @@ import numpy as np
 
 from orchardgen.calib import data as cdata
 from orchardgen.calib import provenance
-from orchardgen.calib.fit import AVERAGING, check_floor, map_shards, split_entries
+from orchardgen.calib.fit import AVERAGING, check_floor, map_shards, rows_of, split_entries
 from orchardgen.depth import join
 from orchardgen.depth.metrics import FLOOR_M, RMSE
 from orchardgen.lsq import dot
@@ -289,7 +289,8 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
     depth = cdata.check_depth_kinds(data_dir, ps, train + val, depth_kind, "calibrate sweep")
     cov = join.coverage(ps, train + val)
     cov.warn()
-    parts = map_shards(_train_pass, [(str(data_dir), pred_name, e, mask, grid, depth_kind) for e in train], jobs)
+    parts = map_shards(_train_pass, [(str(data_dir), pred_name, e, mask, grid, depth_kind) for e in train], jobs,
+                       rows_of(train))
     stats = np.array([s for p in parts for s in p[0]])  # (F, E, W, S, 6)
     stds = np.array([s for p in parts for s in p[1]])  # (F, E)
     lefts = np.array([s for p in parts for s in p[2]])  # (F, E, S)
@@ -324,7 +325,7 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
     betas = np.array([k[1] for k in keys], dtype=np.float64)
     spaces = np.array([k[2] for k in keys], dtype=object)
     vparts = map_shards(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric",
-                                     depth_kind, floor) for e in val], jobs)
+                                     depth_kind, floor) for e in val], jobs, rows_of(val))
     scores = [RMSE(floor) for _ in keys]
     unc = RMSE(floor)
     for part in vparts:

@@ -61,10 +61,11 @@ def _pass(args):
 def score(data_dir, pred_set, entries, mask: str, lo: float, hi: float, floor: float, depth_kind=None,
           only: dict | None = None, jobs: int = 1) -> dict:
     """The sensor block of ``eval`` (see the module docstring); ``only``: task id → frame ids to score."""
-    from orchardgen.calib.fit import map_shards
+    from orchardgen.calib.fit import map_shards, rows_of
 
     parts = map_shards(_pass, [(str(data_dir), pred_set.name, e, mask, lo, hi, floor, depth_kind,
-                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs)
+                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs,
+                       rows_of(entries))
     rm = metrics.RMSE(floor)
     tot = {"pixels": 0, "measured": 0, "frames_without_measurement": 0, **{c: [0, 0] for c in CLASSES}}
     for r, c in parts:
