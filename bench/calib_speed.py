@@ -198,8 +198,10 @@ def fit_child(data: str, mask: str, jobs: int) -> dict:
     th.start()
     t0, c0 = time.perf_counter(), time.process_time()
     cfit.fit(data, "bench", cfit.FitSpec(mask=mask), jobs=jobs)
+    wall = time.perf_counter() - t0
+    cfit.close_workers()  # (waited for: their CPU time is counted below)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    out = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0 + kids.ru_utime + kids.ru_stime,
+    out = {"wall_s": wall, "cpu_s": time.process_time() - c0 + kids.ru_utime + kids.ru_stime,
            "peak_rss_mb": peak_rss_mb()}
     done.set()
     th.join()

@@ -184,3 +184,65 @@ def test_info_cli_text_and_json(cli):
     res = cli("trees", "info", path, "--json")
     s = json.loads(res.stdout)
     assert s["tree_id"] == "tiny_s0_000" and sum(s["counts"].values()) == s["cylinders"]
+
+
+def _reference_dumps(tree) -> str:
+    """The canonical text as the encoder writes :func:`model.to_document`: the definition model.dumps keeps."""
+    doc = model.to_document(tree)
+    cyls = doc.pop("cylinders")
+    head = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
+    body = ",\n".join("    " + json.dumps(c, separators=(", ", ": "), allow_nan=False) for c in cyls)
+    return head[:-2] + ',\n  "cylinders": [\n' + body + "\n  ]\n}\n"
+
+
+BUNDLED_TREES = sorted((ROOT / "trees").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", BUNDLED_TREES, ids=[p.name for p in BUNDLED_TREES])
+def test_dumps_is_the_documents_encoding_and_loads_checks_columns_as_records(path, monkeypatch):
+    tree = model.load(path)
+    assert model.dumps(tree) == _reference_dumps(tree) == path.read_text()
+    monkeypatch.setattr(model, "_cylinders_checked", lambda cyls: None)  # the one-by-one checks
+    slow = model.load(path)
+    for f in ("ids", "kind", "parent", "start", "end", "radius_start", "radius_end"):
+        a, b = getattr(tree, f), getattr(slow, f)
+        assert a.dtype == b.dtype and np.array_equal(a, b), f
+    assert (tree.part, tree.source, tree.tree_id, tree.architecture) == \
+        (slow.part, slow.source, slow.tree_id, slow.architecture)
+
+
+def test_dumps_rounds_what_is_not_yet_rounded():
+    """Unrounded, large, tiny and negative-zero values: the same text as the encoder's, and no NaN written."""
+    rng = np.random.default_rng(5)
+    tree = model.load(ROOT / "trees" / "tiny_s0_000.json")
+    for scale in (1e-9, 1e-3, 1.0, 1e3, 1e5, 1e6, 3e7, 1e12):
+        tree.start = rng.normal(size=tree.start.shape) * scale
+        tree.end = tree.start + rng.normal(size=tree.start.shape) * scale + 1
+        tree.radius_start = np.abs(rng.normal(size=len(tree))) * scale + 1e-3
+        tree.start[0, 0] = -0.0
+        tree.end[0, 1] = 0.1 + 0.2
+        assert model.dumps(tree) == _reference_dumps(tree), scale
+    tree.end[1, 2] = np.nan
+    with pytest.raises(ValueError):
+        model.dumps(tree)
+
+
+def test_unusual_values_take_the_one_by_one_checks():
+    """A bool where a number goes, an int subclass, a duplicate id: the column checks step aside and the
+    record checks name the problem as before."""
+    doc = json.loads((ROOT / "trees" / "tiny_s0_000.json").read_text())
+    bad = json.loads(json.dumps(doc))
+    bad["cylinders"][3]["start"][1] = True
+    with pytest.raises(InputError, match=r"cylinders\[3\]\.start\[1\]: must be a number, got true"):
+        model.from_document(bad, "t.json")
+    bad = json.loads(json.dumps(doc))
+    bad["cylinders"][2]["id"] = bad["cylinders"][1]["id"]
+    with pytest.raises(InputError, match=r"cylinders\[2\]\.id: duplicate id"):
+        model.from_document(bad, "t.json")
+
+    class Int(int):
+        pass
+
+    odd = json.loads(json.dumps(doc))
+    odd["cylinders"][0]["id"] = Int(odd["cylinders"][0]["id"])
+    assert model.dumps(model.from_document(odd)) == model.dumps(model.from_document(doc))

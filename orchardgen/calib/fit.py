@@ -88,6 +88,12 @@ def map_shards(fn, items, jobs: int, weights=None):
         raise
 
 
+def close_workers() -> None:
+    """Stop the processes :func:`map_shards` keeps (they also stop when this process exits)."""
+    while _POOLS:
+        _POOLS.popitem()[1].shutdown(wait=True)
+
+
 def rows_of(entries) -> list[int]:
     """Each shard entry's rows: the :func:`map_shards` weights of a pass over those shards."""
     return [int(e.get("rows") or 0) for e in entries]
