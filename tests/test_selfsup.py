@@ -20,7 +20,7 @@ K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
 
 
 def _t(a):
-    return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    return torch.tensor(np.asarray(a), dtype=torch.float32)  # (a copy: depth views are read-only)
 
 
 # ---------------------------------------------------------------------- view synthesis

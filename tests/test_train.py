@@ -326,3 +326,21 @@ def test_official_pth_checkpoints(tmp_path):
     torch.save({"weight": torch.zeros(3)}, bad)
     with pytest.raises(InputError, match="not an official Depth Anything V2 checkpoint"):
         build_model(str(bad))
+
+
+def test_a_sample_never_shares_a_read_only_depth_view():
+    """A frame already at the working size (no resize, no crop) gives tensors of their own memory: its depth
+    is a read-only view of the shard's buffer, which torch must not hold (writing to it is undefined)."""
+    import warnings
+
+    from orchardgen.train import data
+
+    depth = np.ones((70, 98), np.float32)
+    depth.flags.writeable = False
+    frame = {"rgb": np.zeros((70, 98, 3), np.uint8), "depth": depth, "labels": np.ones((70, 98), np.uint8),
+             "frame_id": "f"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = data.to_sample(frame, 70, None)
+    s["depth"] += 1.0  # its own memory
+    assert float(s["depth"].mean()) == 2.0 and depth.max() == 1.0

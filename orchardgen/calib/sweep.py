@@ -239,10 +239,12 @@ def _val_pass(args):
                 g = g_all
             if g.size == 0:
                 continue
-            # αx + β at the worse end of the frame's x range: where it is positive (and above the reciprocal's
-            # overflow), it is so at every pixel (rounding is monotone), and the line's depths need no check.
+            # αx + β at the ends of the frame's x range: where it is positive (above the reciprocal's overflow)
+            # and finite at both, it is so at every pixel (rounding is monotone), and the line's depths need no
+            # check.
             a, b = alphas[idx], betas[idx]
-            low = np.minimum(a * x.min() + b, a * x.max() + b)
+            ends = np.stack([a * x.min() + b, a * x.max() + b])
+            low = np.where(np.isfinite(ends).all(axis=0), ends.min(axis=0), -np.inf)
             if space == "depth":
                 exact = low > 0
                 if exact.any():

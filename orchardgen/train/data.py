@@ -61,6 +61,13 @@ def draw_crop(height: int, width: int, size: int, rng: np.random.Generator) -> t
     return y, x, bool(rng.random() < 0.5)
 
 
+def _tensor(a: np.ndarray, dtype=None) -> torch.Tensor:
+    """A tensor of its own memory where ``a`` is read-only (a frame's depth is a view of the shard's buffer,
+    and a frame that needs no resize or crop would otherwise reach torch as that view), else without a copy."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return torch.from_numpy(a if a.flags.writeable else a.copy())
+
+
 def to_sample(frame: dict, size: int, rng: np.random.Generator | None, depth_range=(0.05, 20.0),
               crop: tuple[int, int, bool] | None = None, camera_order: int | None = None,
               mask_names=MASK_NAMES) -> dict:
@@ -82,8 +89,8 @@ def to_sample(frame: dict, size: int, rng: np.random.Generator | None, depth_ran
     extra = {} if camera_order is None else {"camera": _camera(frame, size, crop, camera_order)}
     return {
         "image": torch.from_numpy(img.transpose(2, 0, 1).astype(np.float32)),
-        "depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)),
-        "masks": torch.from_numpy(np.ascontiguousarray(masks)),
+        "depth": _tensor(depth, np.float32),
+        "masks": _tensor(masks),
         "box_present": torch.tensor(bool(frame.get("box_present", False))),
         "frame_id": frame["frame_id"],
         **extra,
