@@ -109,6 +109,12 @@ def test_micro_study_tables_match_runs(ref, tmp_path, cli):
         # every table here used a test predictor or the tiny random DA2
         assert "**NOT PRETRAINED**" in (tables / f"{name}.md").read_text(), name
         assert json.loads((tables / f"{name}.json").read_text())["not_pretrained"] is True
+    # and so is every figure: marked across its top, in the report and in the index
+    assert index["figures"] and index["figures_not_pretrained"] == index["figures"]
+    html_text = (out / "report.html").read_text()
+    for name in index["figures"]:
+        assert f"<h2>{name} (<strong>NOT PRETRAINED</strong>)</h2>" in html_text
+        assert f"![{name}](figures/{name}.png) **NOT PRETRAINED**" in (tables / "report.md").read_text()
 
     # fine-tuning: mean ± std over the two seeds of each run's best validation RMSE
     box = json.loads((tables / "box_modes.json").read_text())

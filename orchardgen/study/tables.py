@@ -429,7 +429,14 @@ def refiner_slices(grid: Table) -> list[Table]:
     return [t for t in out if t.rows]
 
 
-def _figures(out: Path, tabs, steps) -> dict[str, Path]:
+FIGURE_NOT_PRETRAINED = ("NOT PRETRAINED\na tiny random model or a test predictor: the numbers test the pipeline,"
+                         " not the method")
+#: The tables of the runs whose curves the loss figure draws (fine-tuning, refiners).
+CURVE_TABLES = ("box_modes", "compositions", "refiners")
+
+
+def _figures(out: Path, tabs, steps) -> dict[str, tuple[Path, bool]]:
+    """name → (PNG path, whether it is drawn from a not-pretrained model's numbers)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -440,12 +447,18 @@ def _figures(out: Path, tabs, steps) -> dict[str, Path]:
     fig_dir.mkdir(parents=True, exist_ok=True)
     by = {t.name: t for t in tabs}
 
-    def save(fig, name):
+    def save(fig, name, not_pretrained: bool):
+        """Write the figure; one drawn from a not-pretrained model's numbers says so across its top, as its
+        tables do."""
+        if not_pretrained:
+            fig.subplots_adjust(top=0.76)
+            fig.text(0.5, 0.985, FIGURE_NOT_PRETRAINED, ha="center", va="top", color="#b00000", fontsize=8,
+                     fontweight="bold")
         p = fig_dir / f"{name}.png"
         with atomic.atomic_path(p) as tmp:
             fig.savefig(tmp, format="png", dpi=90, metadata={"Software": None})
         plt.close(fig)
-        figs[name] = p
+        figs[name] = (p, not_pretrained)
 
     if "stages" in by:
         fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -457,7 +470,7 @@ def _figures(out: Path, tabs, steps) -> dict[str, Path]:
         ax.set_xlabel("validation RMSE (m), mean ± std over seeds")
         ax.set_title("RMSE by stage")
         fig.tight_layout()
-        save(fig, "rmse_by_stage")
+        save(fig, "rmse_by_stage", by["stages"].not_pretrained)
     if "anchors" in by:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for d, m in sorted({(r["dataset"], r["model"]) for r in by["anchors"].rows}):
@@ -475,7 +488,7 @@ def _figures(out: Path, tabs, steps) -> dict[str, Path]:
         ax.set_title("Box strategies by λ (dotted: base, fix β, fix α, per-shot)")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        save(fig, "anchor_lambda")
+        save(fig, "anchor_lambda", by["anchors"].not_pretrained)
     curves = [s for s in steps if s.kind in ("train", "refine")]
     if curves:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
@@ -492,7 +505,8 @@ def _figures(out: Path, tabs, steps) -> dict[str, Path]:
             ax.set_ylabel("RMSE (m)")
             ax.legend(fontsize=6)
         fig.tight_layout()
-        save(fig, "loss_curves")
+        # the curves of the fine-tuning and refiner runs: the tables of those runs say whether they are
+        save(fig, "loss_curves", any(t.not_pretrained for t in tabs if t.name in CURVE_TABLES))
     return figs
 
 
@@ -525,13 +539,15 @@ def write_all(out, rec, steps) -> None:
     for t in tabs:
         body.append(_md_to_html(t))
         md += [t.markdown(), ""]
-    for name, p in figs.items():
+    for name, (p, np_) in figs.items():
         b64 = base64.b64encode(p.read_bytes()).decode()
-        body.append(f"<h2>{name}</h2><img src='data:image/png;base64,{b64}'>")
-        md.append(f"![{name}](figures/{p.name})")
+        mark = " (<strong>NOT PRETRAINED</strong>)" if np_ else ""
+        body.append(f"<h2>{name}{mark}</h2><img src='data:image/png;base64,{b64}'>")
+        md.append(f"![{name}](figures/{p.name})" + (f" {NOT_PRETRAINED}" if np_ else ""))
     atomic.write_text(tdir / "report.md", "\n".join(md) + "\n")
     atomic.write_text(out / "report.html", "<!doctype html><meta charset=utf-8><title>study</title>\n"
                       + "\n".join(body) + "\n")
     atomic.write_text(tdir / "index.json", json.dumps(
         {"study": rec.name, "seeds": rec.seeds, "tables": sorted(made), "paper_tables": paper,
-         "figures": sorted(figs)}, indent=1) + "\n")
+         "figures": sorted(figs), "figures_not_pretrained": sorted(k for k, (_, np_) in figs.items() if np_)},
+        indent=1) + "\n")
