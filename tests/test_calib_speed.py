@@ -145,17 +145,25 @@ def test_percentiles_are_numpys_bit_for_bit():
             x = np.round(x, 1)  # ties
         qs = qsets[trial % len(qsets)] if trial % 7 else list(rng.uniform(0, 100, int(rng.integers(1, 6))))
         np.testing.assert_array_equal(cdata.percentiles(x, qs), np.percentile(x, qs))
+        x32 = x.astype(np.float32)  # the percentiles of its float64 values
+        np.testing.assert_array_equal(cdata.percentiles(x32, qs), np.percentile(x32.astype(np.float64), qs))
 
 
 def test_clipped_stats_are_the_stats_of_the_clipped_rows():
     rng = np.random.default_rng(1)
-    x = 2.0 + rng.standard_t(3, 5000)
+    x = 2.0 + np.abs(rng.standard_t(3, 5000))  # positive: 1/x is monotone
     y = 0.7 * x + rng.normal(0, 0.1, x.size)
     pct = np.percentile(x, [0, 1, 5, 10, 30, 70, 90, 95, 99, 100])
     for pairs in ([(0, 9), (1, 8), (2, 7), (3, 6)], [(4, 5), (0, 9)], [(5, 6), (3, 4)]):  # the last: no middle
         bounds = np.array([[pct[a], pct[b]] for a, b in pairs])
         ref = sw._stats(np.stack([np.clip(x, a, b) for a, b in bounds]), y)
-        np.testing.assert_allclose(sw._clipped_stats(x, y, bounds), ref, rtol=1e-11, atol=1e-9)
+        for tail in (sw._tails(x, bounds), None):  # the pixels some row may clip; None: all of them
+            np.testing.assert_allclose(sw._clipped_stats(x, y, bounds, tail), ref, rtol=1e-11, atol=1e-9)
+        # the tails found in another monotone space of x (the sweep finds them once, in the prediction's)
+        inv = np.stack([1 / bounds[:, 1], 1 / bounds[:, 0]], axis=1)
+        ref_inv = sw._stats(np.stack([np.clip(1 / x, a, b) for a, b in inv]), y)
+        np.testing.assert_allclose(sw._clipped_stats(1 / x, y, inv, sw._tails(x, bounds)), ref_inv, rtol=1e-11,
+                                   atol=1e-9)
 
 
 @pytest.mark.parametrize("how", ["good", "signs"])

@@ -146,10 +146,12 @@ def eroded_at(mask: np.ndarray, radii, idx: np.ndarray) -> list:
     for h in range(1, max(int(w.max()) for w in widths.values()) + 1):
         s, t = np.uint64(h), np.uint64(64 - h)  # pixel x holds the mask at x + h, then at x - h
         rows.append(rows[-1] & ((M >> s) | (after << t)) & ((M << s) | (before >> t)))
+    # Each pixel is looked up as one byte of the little-endian words (byte 8k + j // 8 of a row holds padded
+    # columns 64k + 8(j // 8) ... + 7): a gather of bytes, not of words.
     y = idx // W
     x = idx - y * W + R
-    flat = y * words + (x >> 6)
-    bit = (x & 63).astype(np.uint64)
+    at = y * (words * 8) + (x >> 3)
+    bit = (x & 7).astype(np.uint8)
     out = []
     for r in radii:
         if r <= 0:
@@ -159,9 +161,9 @@ def eroded_at(mask: np.ndarray, radii, idx: np.ndarray) -> list:
         for dy, h in zip(range(-r, r + 1), widths[r]):
             part = rows[h][R + dy:R + dy + H]
             acc = part.copy() if acc is None else np.bitwise_and(acc, part, out=acc)
-        v = np.take(acc.reshape(-1), flat)
+        v = np.take(acc.view(np.uint8).reshape(-1), at)
         np.right_shift(v, bit, out=v)
-        out.append(np.bitwise_and(v, np.uint64(1), out=v).astype(bool))
+        out.append(np.bitwise_and(v, np.uint8(1), out=v).view(bool))
     return out
 
 
@@ -266,7 +268,9 @@ def _order_stats(x: np.ndarray, ks: np.ndarray) -> np.ndarray:
 
 def percentiles(x: np.ndarray, qs) -> np.ndarray:
     """``np.percentile(x, qs)`` (the linear method) of a finite float64 array, bit for bit (its virtual
-    indices and its two-sided interpolation), from :func:`_order_stats`."""
+    indices and its two-sided interpolation), from :func:`_order_stats`. A float32 array gives the
+    percentiles of its float64 values (its order statistics are found in float32: the same values, half the
+    memory to move)."""
     n = x.size
     q = np.true_divide(np.asarray(qs, dtype=np.float64), 100)
     virtual = (n - 1) * q
@@ -277,7 +281,7 @@ def percentiles(x: np.ndarray, qs) -> np.ndarray:
     prev[below] = nxt[below] = 0
     prev_i, next_i = prev.astype(np.intp) % n, nxt.astype(np.intp) % n
     ks = np.unique(np.concatenate([prev_i, next_i]))
-    values = _order_stats(x, ks)
+    values = _order_stats(x, ks).astype(np.float64)
     a, b = values[np.searchsorted(ks, prev_i)], values[np.searchsorted(ks, next_i)]
     t = virtual - prev
     diff = b - a

@@ -67,29 +67,34 @@ def _stats(x: np.ndarray, y: np.ndarray) -> np.ndarray:
                      np.einsum("...i,...i->...", dx, np.broadcast_to(dy, dx.shape))], axis=-1)
 
 
-def _clipped_stats(x: np.ndarray, y: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+def _tails(x: np.ndarray, bounds: np.ndarray) -> np.ndarray | None:
+    """The pixels some row ``(lo, hi)`` of ``bounds`` may clip: those outside [largest lo, smallest hi] (the
+    others are clipped by no row); None when that middle is empty."""
+    lo_max, hi_min = bounds[:, 0].max(), bounds[:, 1].min()
+    return np.flatnonzero((x < lo_max) | (x > hi_min)) if lo_max <= hi_min else None
+
+
+def _clipped_stats(x: np.ndarray, y: np.ndarray, bounds: np.ndarray, tail: np.ndarray | None) -> np.ndarray:
     """:func:`_stats` of ``np.clip(x, lo, hi)`` for each row ``(lo, hi)`` of ``bounds`` against y (x, y
-    finite). The pixels between the largest ``lo`` and the smallest ``hi`` are clipped by no row: their sums
-    are the whole frame's less the rest's, so each row clips only the rest (the tails, a fifth of the
-    pixels for the paper's winsorisations). Values are shifted by their means first, so that the raw sums
-    below keep their digits (nothing cancels)."""
+    finite). ``tail`` (:func:`_tails`, or the same pixels found in another monotone space of x): every pixel
+    outside it is clipped by no row, so its sums are the whole frame's less the tail's, and each row clips
+    only the tail (a fifth of the pixels for the paper's winsorisations); None: every pixel is clipped.
+    Values are shifted by their means first, so that the raw sums below keep their digits (nothing
+    cancels)."""
     n = x.size
     cx, cy = x.mean(), y.mean()
     xs, ys = x - cx, y - cy
     s1, sxx, sxy = float(xs.sum()), dot(xs, xs), dot(xs, ys)
     sy, syy = float(ys.sum()), dot(ys, ys)
-    lo_max, hi_min = bounds[:, 0].max(), bounds[:, 1].min()
-    if lo_max <= hi_min:
-        tail = np.flatnonzero((x < lo_max) | (x > hi_min))
+    if tail is not None:
         xt, yt = xs[tail], ys[tail]
         s1, sxx, sxy = s1 - float(xt.sum()), sxx - dot(xt, xt), sxy - dot(xt, yt)
     else:
         xt, yt = xs, ys
         s1 = sxx = sxy = 0.0
-    X = np.empty((len(bounds), xt.size))
-    for k, (lo, hi) in enumerate(bounds):
-        # clip(x - c, lo - c, hi - c) == clip(x, lo, hi) - c: subtracting c keeps the order of every pair
-        np.clip(xt, lo - cx, hi - cx, out=X[k])
+    # Every row at once; clip(x - c, lo - c, hi - c) == clip(x, lo, hi) - c: subtracting c keeps the order of
+    # every pair.
+    X = np.clip(xt[None, :], (bounds[:, :1] - cx), (bounds[:, 1:] - cx))
     s1 = s1 + X.sum(axis=1)
     sxx = sxx + np.einsum("ij,ij->i", X, X)
     sxy = sxy + np.einsum("ij,j->i", X, yt)
@@ -142,10 +147,14 @@ def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
         left[ei] = n_region - int(np.count_nonzero(m))
         if not m.any():
             continue
-        p = pred0[m].astype(np.float64)
+        p32 = pred0[m]
+        p = p32.astype(np.float64)
         g = gt0[m].astype(np.float64)
         std[ei] = g.std()
-        pct = cdata.percentiles(p, qs)
+        pct = cdata.percentiles(p32, qs)
+        # The pixels some winsorisation clips, found once in the prediction's own values: the same pixels
+        # may be clipped in every space monotone in it (the others lie between every row's bounds there too).
+        tail = _tails(p, np.stack([[pct[pos[a]], pct[pos[b]]] for a, b in grid.winsor]))
         for si, space in enumerate(grid.spaces):
             x, y = cdata.to_space(p, g, space, kind)
             if _monotone(p, space, kind) and np.isfinite(x).all() and np.isfinite(y).all():
@@ -153,7 +162,8 @@ def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
                 lo = np.array([tx[pos[a]] for a, _ in grid.winsor])
                 hi = np.array([tx[pos[b]] for _, b in grid.winsor])
                 left[ei, si] = n_region - y.size
-                out[ei, :, si] = _clipped_stats(x, y, np.stack([np.minimum(lo, hi), np.maximum(lo, hi)], axis=1))
+                out[ei, :, si] = _clipped_stats(x, y, np.stack([np.minimum(lo, hi), np.maximum(lo, hi)], axis=1),
+                                                tail)
                 continue
             # The general case (a prediction of either sign under a reciprocal, or a value that is not finite
             # in this space): clip, convert each row, and leave out a pixel not finite in any row.
