@@ -285,6 +285,16 @@ def main():
             print(f"  calibrate fit --jobs 2 {t_jobs:6.2f} s = {t_fit / t_jobs:.2f}x one process ({len(cfit.entries_for(data))}"
                   " shards; the workers start once per process and are kept, so the fastest run leaves out their"
                   " start: the fresh-process lines below include it)")
+            pairs = []  # fit and sweep one after the other, so that both see the same phase of a shared machine
+            for _ in range(2 * max(1, args.repeat)):
+                c0 = time.process_time()
+                cfit.fit(data, "bench", cfit.FitSpec(mask=mask))
+                c1 = time.process_time()
+                sw.sweep(data, "bench", mask)
+                pairs.append((time.process_time() - c1) / (c1 - c0))
+            pairs.sort()
+            print(f"  the sweep against one fit run just before it, in CPU time, {len(pairs)} pairs: median"
+                  f" {pairs[len(pairs) // 2]:.2f}x (from {pairs[0]:.2f}x to {pairs[-1]:.2f}x; target <= 2x)")
             print(f"  in CPU time: calibrate fit {c_fit:6.2f} s = {frames / c_fit:6.1f} frames per CPU-second"
                   f"{' (target >= 40)' if mask == 'tree' else ''}; read + decode alone {frames / c_dec:6.1f}; the"
                   f" sweep {c_sweep / c_fit:.2f}x one fit")
