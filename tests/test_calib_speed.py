@@ -193,3 +193,21 @@ def test_sweep_frame_statistics_equal_each_configuration_computed_alone(data, ho
             ok = np.isfinite(x).all(axis=0) & np.isfinite(y)
             assert left[ei, si] == np.count_nonzero(region) - np.count_nonzero(ok)
             np.testing.assert_allclose(stats[ei, :, si], sw._stats(x[:, ok], y[ok]), rtol=1e-10, atol=1e-9)
+
+
+def test_jobs_workers_are_kept_for_the_passes_and_stopped_with_the_command(data, cli, tmp_path, monkeypatch):
+    """``--jobs 2``: one set of worker processes serves both passes of a fit (the shards' results in shard
+    order, the same numbers as one process), and the CLI stops them when the command ends."""
+    cfit.close_workers()
+    made = []
+    real = cfit.ProcessPoolExecutor
+    monkeypatch.setattr(cfit, "ProcessPoolExecutor", lambda *a, **k: made.append(1) or real(*a, **k))
+    one = cfit.fit(data, "good", cfit.FitSpec(mask="tree"))
+    two = cfit.fit(data, "good", cfit.FitSpec(mask="tree"), jobs=2, rescore_pixels=True)  # two passes, one pool
+    assert made == [1] and cfit._POOLS
+    _same(one, cfit.fit(data, "good", cfit.FitSpec(mask="tree"), rescore_pixels=True))
+    _same(two, one)
+    res = cli("calibrate", "fit", data, "--pred", "good", "--mask", "tree", "--jobs", "2", "--out",
+              tmp_path / "calib.json")
+    assert res.exit_code == 0, res.output
+    assert not cfit._POOLS  # stopped with the command

@@ -70,7 +70,8 @@ _POOLS: dict[int, ProcessPoolExecutor] = {}
 def map_shards(fn, items, jobs: int, weights=None):
     """``[fn(i) for i in items]``, over ``jobs`` processes when there is more than one item. The processes
     (spawned: nothing is forked) are started once and kept for the passes that follow (a fit's two passes,
-    a sweep's train and validation passes), so that their start and imports are paid once per command.
+    a sweep's train and validation passes), so that their start and imports are paid once per command; the
+    CLI stops them when its command ends (:func:`close_workers`).
     ``weights`` (e.g. each shard's rows): the heaviest items are started first, so that no large shard is
     left to one worker at the end; results (and the first error) come in the order of ``items``."""
     if jobs <= 1 or len(items) <= 1:
