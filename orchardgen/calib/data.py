@@ -110,16 +110,15 @@ _widths_cache: dict[int, np.ndarray] = {}
 def _half_widths(radius: int) -> np.ndarray:
     """The half-width of each row (dy = -r..r) of :func:`disc`, whose rows are runs centred on the middle
     column (checked; cached)."""
-    h = _widths_cache.get(radius)
-    if h is None:
+    if radius not in _widths_cache:
         k = disc(radius).astype(bool)
         h = k.sum(axis=1) // 2
         c = k.shape[1] // 2
         for row, hw in zip(k, h):
             if not (row[c - hw:c + hw + 1].all() and row.sum() == 2 * hw + 1):
                 raise AssertionError(f"the erosion disc of radius {radius} has a row that is not a centred run")
-        h = _widths_cache[radius] = h
-    return h
+        _widths_cache[radius] = h
+    return _widths_cache[radius]
 
 
 def eroded_at(mask: np.ndarray, radii, idx: np.ndarray) -> list:
