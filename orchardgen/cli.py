@@ -31,7 +31,9 @@ def _param_hint(exc: click.BadParameter, ctx) -> str:
         hint = exc.param_hint
         return " / ".join(hint) if isinstance(hint, (list, tuple)) else str(hint)
     if exc.param is not None:
-        return exc.param.opts[0] if getattr(exc.param, "opts", None) else exc.param.human_readable_name
+        if isinstance(exc.param, click.Option) and exc.param.opts:
+            return exc.param.opts[0]
+        return exc.param.human_readable_name
     return "argument"
 
 
@@ -46,6 +48,11 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except InputError as exc:
             raise _InputFailure(str(exc)) from None
+        except click.MissingParameter as exc:  # its .message is empty: say what is missing and where to look
+            what = "option" if isinstance(exc.param, click.Option) else "argument"
+            where = exc.ctx.command_path if exc.ctx is not None else "orchardgen"
+            raise _InputFailure(f"{_param_hint(exc, ctx)}: missing: the {what} is required"
+                                f" (see `{where} --help`)") from None
         except click.BadParameter as exc:
             raise _InputFailure(f"{_param_hint(exc, ctx)}: {exc.message}") from None
         except (click.ClickException, click.exceptions.Exit, click.Abort):

@@ -22,7 +22,7 @@ def cli():
     saved = (log.propagate, log.level, list(log.handlers))
 
     def run(*args):
-        return runner.invoke(group, [str(a) for a in args], catch_exceptions=False)
+        return runner.invoke(group, [str(a) for a in args], catch_exceptions=False, prog_name="orchardgen")
 
     yield run
     # The CLI sets up the "orchardgen" logger for a terminal; give later tests (caplog) the logger back.

@@ -199,3 +199,17 @@ def test_a_bug_keeps_its_traceback(cli, monkeypatch):
         assert describe(exc) is None
     assert describe(RuntimeError("something else broke")) is None
     assert describe(KeyError("x")) is None
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("dataset", "export"), "DATA: missing: the argument is required (see `orchardgen dataset export --help`)"),
+    (("dataset", "export", "x"), "--out: missing: the option is required (see `orchardgen dataset export --help`)"),
+    (("dataset", "info"), "DATA: missing: the argument is required"),
+    (("dataset", "build", "datasets/default.toml"), "--out: missing: the option is required"),
+    (("trees", "generate", "--arch", "nope"), "--arch: 'nope' is not one of 'envy', 'ufo', 'tiny'"),
+])
+def test_missing_and_bad_options_name_themselves(cli, args, needle):
+    res = cli(*args)
+    assert res.exit_code == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("orchardgen: error: ")]
+    assert len(lines) == 1 and needle in lines[0], res.stderr
