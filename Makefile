@@ -1,30 +1,34 @@
 # orchardgen: `make dataset` renders the default dataset, `make test` runs `make lint` (pyflakes), then the suite.
-# Both set up .venv first (quick when pyproject.toml has not changed).
+# Each sets up .venv first with what it needs (quick when pyproject.toml has not changed).
 
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.orchardgen-installed
 DATA   ?= data/default
 PYTEST_ARGS ?=
 
 VENV42 := .venv-blender42
 BPY42  ?= 4.2.23
 
-.PHONY: setup dataset train study lint test test-blender42 bench trees clean
+.PHONY: setup setup-render setup-train dataset train study lint test test-fast test-blender42 bench trees clean
 
-setup: $(STAMP)
-
-$(STAMP): pyproject.toml
+# Each target installs what it needs: rendering (the core + bpy), training (+ torch, transformers), or all
+# (+ the test tools). A stamp per extra set; reinstalled when pyproject.toml changes.
+$(VENV)/.installed-%: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip==24.3.1
-	$(PY) -m pip install --quiet -e '.[render,train,test]'
-	@touch $(STAMP)
+	$(PY) -m pip install --quiet -e '.[$(subst +,$(comma),$*)]'
+	@touch $@
+
+comma := ,
+setup-render: $(VENV)/.installed-render
+setup-train: $(VENV)/.installed-render+train
+setup: $(VENV)/.installed-render+train+test
 
 DATASET_RECIPE ?= datasets/default.toml
 
 # Render the default dataset (resumes if interrupted), validate it, summarise it, draw previews.
-dataset: setup
+dataset: setup-render
 	$(VENV)/bin/orchardgen dataset build $(DATASET_RECIPE) --out $(DATA)
 	$(VENV)/bin/orchardgen dataset validate $(DATA)
 	$(VENV)/bin/orchardgen dataset info $(DATA)
@@ -37,7 +41,7 @@ TRAIN_CONFIG ?= configs/train_default.toml
 
 # Fine-tune DA2 on the `make dataset` output (tiny random init unless WEIGHTS=dir), predict the validation
 # frames and print validation metrics per mask. Rerunning resumes (and stops at once when finished).
-train: setup
+train: setup-train
 	@test -f $(DATA)/dataset.json || $(MAKE) dataset DATA=$(DATA)
 	$(VENV)/bin/orchardgen train --data $(DATA) --config $(TRAIN_CONFIG) --out $(RUN) \
 		$(if $(WEIGHTS),--weights $(WEIGHTS),--init tiny) $(if $(wildcard $(RUN)/latest),--resume,)
@@ -51,7 +55,7 @@ STUDY ?= studies/small.toml
 # The study (orchardgen study): predictions, calibration sweep, box anchors, fine-tuning per box-loss mode and
 # composition, refiner grid, tables and OUT/report.html. Default: the small study on the bundled trees (tiny
 # random models, 2 seeds); STUDY=studies/paper.toml WEIGHTS=dir for a real one. Rerunning skips verified steps.
-study: setup
+study: setup-train
 	$(VENV)/bin/orchardgen study $(STUDY) --out $(OUT) $(if $(WEIGHTS),--weights $(WEIGHTS),)
 	@echo "tables: $(OUT)/tables, report: $(OUT)/report.html"
 
@@ -61,6 +65,10 @@ lint: setup
 
 test: setup lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# The fast loop: unit tests only (no Blender, no subprocess).
+test-fast: setup
+	$(PY) -m pytest -q -m "not blender and not slow and not subprocess and not slurm" $(PYTEST_ARGS)
 
 # The render tests on Blender 4.2 LTS, in a venv of their own.
 $(VENV42)/.installed: pyproject.toml
