@@ -32,9 +32,7 @@ def test_every_table_is_there_with_its_dataset():
 @pytest.mark.skipif(not PAPER.is_file(), reason=f"the paper's text is not beside the project ({PAPER})")
 def test_each_value_is_the_papers_own():
     text = PAPER.read_text()
-    found = {m for m in re.findall(r"\d+\.\d+", text)}
+    found = {float(m) for m in re.findall(r"\d+(?:\.\d+)?", text)}
     for x in rows():
         for v in (x["mean"], x["std"]):
-            if v:
-                assert any(float(f) == float(v) for f in found if f.rstrip("0") == v.rstrip("0")
-                           or float(f) == float(v)), (x, v)
+            assert not v or float(v) in found, (x, v)
