@@ -1,14 +1,21 @@
 """View groups for multi-view refinement, from the shards.
 
-For every frame of a stereo rig (a group of two views, l and r), a group is: the target view, its stereo
-partner, then the views of the ``pairs − 1`` other rigs whose centres are nearest to the target's rig
-centre — all from the same shard, so a group never mixes trees, splits or camera sets. Each view carries
-RGB (bilinear resize, ImageNet-normalised), the input depth from a named prediction set (bilinear; an
-optional calibration α, β is applied), GT depth and masks (nearest neighbour only), K (scaled to the new
-size) and cam2world; with ``full=True`` the target view also keeps its full-resolution GT and masks (for
-scoring at full resolution).
+For every view ``l`` or ``r`` of a stereo rig (the frames sharing a group id: views ``l`` and ``r``, with or
+without a centre view ``c``, or any two views), a group is: the target view, its stereo partner, then the
+``l``/``r`` views of ``pairs − 1`` other rigs of the **same shot height** (the seed's "same shot" across the
+set's positions: an arc's other poses at that height), drawn without replacement with probability ∝ 1 /
+(distance between the rig centres), seeded by the target frame (:func:`_orders`) — all from the same shard,
+so a group never mixes trees, splits or camera sets. A centre view ``c`` is never in a group. A rig's height
+is the rank of its shot among the shots of its camera position (``dataset.json`` ``camera_sets``: an arc's
+six heights are ranks 0-5 at every pose); a dataset that records no positions puts all its rigs at one height.
 
-Which groups a shard holds is decided from cheap columns (frame id, view, group id, pose) and the
+Each view carries RGB (bilinear resize, ImageNet-normalised), the input depth from a named prediction set
+(bilinear; an optional calibration α, β is applied), GT depth and masks (nearest neighbour only), K (scaled to
+the new size) and cam2world; with ``full=True`` the target view also keeps its full-resolution GT and masks
+(for scoring at full resolution). The input depth must be metres: a relative or disparity set is refused
+unless a calibration fit on that kind converts it (:func:`check_input_kind`).
+
+Which groups a shard holds is decided from cheap columns (frame id, shot, view, group id, pose) and the
 prediction set's frame list, before any image is decoded (:func:`shard_plan`): a shard without a group is
 never decoded, and :meth:`GroupPlan.stream` (the training order: a seeded shuffle buffer) resumes after the
 groups a run already consumed without decoding the shards whose groups were all among them.
@@ -21,6 +28,7 @@ import numpy as np
 
 from orchardgen.errors import InputError
 from orchardgen.frames import MASKS
+from orchardgen.scene.shots import name_key
 
 MASK_NAMES = ("trunk", "tree", "spur", "box")
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -59,27 +67,80 @@ def _prepare(f: dict, pred: np.ndarray, size: tuple[int, int], calib, full: bool
 #: What a view needs of its frame (stored or decoded names).
 VIEW_COLUMNS = ("frame_id", "view", "group_id", "rgb", "depth", "labels", "K", "cam2world")
 #: What deciding a shard's groups needs (no image).
-PLAN_COLUMNS = ("frame_id", "view", "group_id", "cam2world", "depth_kind", "camera_model")
+PLAN_COLUMNS = ("frame_id", "shot", "view", "group_id", "cam2world", "depth_kind", "camera_model")
 
 
-def _orders(views: list[dict], pairs: int) -> list[list[int]]:
-    """The groups of one shard's views (dicts with group_id, view, cam2world) as lists of view indices."""
+def shot_levels(info: dict | None) -> dict[int, int] | None:
+    """Each shot's height level within its camera set: the rank of the shot among the shots of its camera
+    position (``info``: the set's ``dataset.json`` record, ``{"positions": [...], ...}``), or None when the
+    dataset records no positions."""
+    positions = info.get("positions") if isinstance(info, dict) else None
+    if not isinstance(positions, list):
+        return None
+    seen: dict[int, int] = {}
+    levels = {}
+    for shot, p in enumerate(positions):
+        levels[shot] = seen.get(p, 0)
+        seen[p] = levels[shot] + 1
+    return levels
+
+
+def _pair(views: list[dict], members: list[int]) -> list[int] | None:
+    """The stereo pair of a rig (view indices, l before r), or None when the rig has none."""
+    by_view = {views[k]["view"]: k for k in members}
+    if "l" in by_view and "r" in by_view:
+        return [by_view["l"], by_view["r"]]
+    if len(members) == 2:
+        return sorted(members, key=lambda k: views[k]["view"])
+    return None
+
+
+def _orders(views: list[dict], pairs: int, levels: dict[int, int] | None = None, seed: int = 0) -> list[list[int]]:
+    """The groups of one shard's views (dicts with frame_id, group_id, view, cam2world and, with ``levels``,
+    shot) as lists of view indices: per target (l or r of a rig) the target, its partner, then the pairs of
+    ``pairs − 1`` other rigs at the target rig's height level (``levels``: shot → level, see
+    :func:`shot_levels`; None: one level), drawn with probability ∝ 1 / centre distance, seeded by
+    (``seed``, target frame id, ``pairs``). A target without enough rigs at its height gives no group."""
     rigs: dict[str, list[int]] = {}
     for i, v in enumerate(views):
         rigs.setdefault(v["group_id"], []).append(i)
-    stereo = {g: sorted(m, key=lambda k: views[k]["view"]) for g, m in rigs.items() if len(m) == 2}
-    centres = {g: np.mean([views[k]["cam2world"][:3, 3] for k in m], axis=0) for g, m in stereo.items()}
+    stereo = {g: p for g, m in rigs.items() for p in [_pair(views, m)] if p is not None}
+    centres = {g: np.mean([views[k]["cam2world"][:3, 3] for k in p], axis=0) for g, p in stereo.items()}
+
+    def level(g):
+        return 0 if levels is None else levels.get(int(views[stereo[g][0]]["shot"]), -1)
+
     out = []
     for g, members in stereo.items():
-        others = sorted((o for o in stereo if o != g), key=lambda o: np.linalg.norm(centres[o] - centres[g]))
+        others = [o for o in stereo if o != g and level(o) == level(g)]
         if len(others) < pairs - 1:
             continue
+        dist = np.array([np.linalg.norm(centres[o] - centres[g]) for o in others])
+        weights = 1.0 / np.maximum(dist, 1e-6)
         for t in members:
-            out.append([t] + [k for k in members if k != t] + [k for o in others[:pairs - 1] for k in stereo[o]])
+            chosen: list[int] = []
+            if pairs > 1:
+                rng = np.random.default_rng(np.random.SeedSequence(
+                    seed, spawn_key=(name_key("refine-groups"), name_key(views[t]["frame_id"]), pairs)))
+                drawn = rng.choice(len(others), size=pairs - 1, replace=False, p=weights / weights.sum())
+                chosen = sorted(drawn.tolist(), key=lambda j: (dist[j], j))  # nearest first
+            out.append([t] + [k for k in members if k != t] + [k for j in chosen for k in stereo[others[j]]])
     return out
 
 
-def shard_plan(ds, ps, entry: dict, pairs: int) -> list[list[str]]:
+def check_input_kind(ps, calib: dict | None) -> None:
+    """The refiners take depth in metres: a ``relative`` or ``disparity`` prediction set only with a
+    calibration fit on that kind (which converts it), and a calibration only on the kind it was fit on."""
+    kind = ps.kind
+    fit = None if calib is None else calib.get("kind", "metric")
+    if fit is None and kind != "metric":
+        raise InputError(f"--pred: {ps.name}: holds {kind} depth, not metres; the refiners take metric depth: give"
+                         f" --calib with a calibration fit on it, or a calibrated set (orchardgen calibrate apply)")
+    if fit is not None and fit != kind:
+        raise InputError(f"--calib: fit on {fit} predictions, but --pred {ps.name} holds {kind} depth")
+
+
+def shard_plan(ds, ps, entry: dict, pairs: int, seed: int = 0) -> list[list[str]]:
     """The groups of one shard as lists of frame ids (target first), from cheap columns only."""
     have = set(ps.frame_ids(entry["task_id"]))
     if not have:
@@ -91,7 +152,9 @@ def shard_plan(ds, ps, entry: dict, pairs: int) -> list[list[str]]:
             raise InputError(f"refine: frame {f['frame_id']} holds {kind} depth from a {model} camera; the"
                              " refiners take planar pinhole frames (rectify fisheye sets first: orchardgen dataset"
                              " rectify)")
-    return [[metas[k]["frame_id"] for k in order] for order in _orders(metas, pairs)]
+    infos = (getattr(ds, "manifest", None) or {}).get("camera_sets") or {}
+    levels = shot_levels(infos.get(entry.get("camera_set")))
+    return [[metas[k]["frame_id"] for k in order] for order in _orders(metas, pairs, levels, seed)]
 
 
 def _build(ds, ps, entry: dict, plan: list[list[str]], size, calib, full: bool) -> list[dict]:
@@ -115,11 +178,14 @@ def _build(ds, ps, entry: dict, plan: list[list[str]], size, calib, full: bool) 
     return groups
 
 
-def _open(data_dir, pred_name: str):
+def _open(data_dir, pred_name: str, calib: dict | None):
+    """The dataset and the prediction set, the set's depth kind checked against ``calib``."""
     from orchardgen import dataset
     from orchardgen.depth.predictions import PredictionSet
 
-    return dataset.open(data_dir), PredictionSet(data_dir, pred_name)
+    ds, ps = dataset.open(data_dir), PredictionSet(data_dir, pred_name)
+    check_input_kind(ps, calib)
+    return ds, ps
 
 
 def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(224, 168), calib: dict | None = None,
@@ -129,7 +195,7 @@ def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(224,
     ``full``: the target view's full-resolution ``gt_full`` and ``masks_full`` too."""
     if pairs < 1:
         raise ValueError("pairs must be >= 1")
-    ds, ps = _open(data_dir, pred_name)
+    ds, ps = _open(data_dir, pred_name, calib)
     if entries is None:
         entries = ds.select(split=split, camera_set=camera_set, tree=tree)
     for entry in entries:
@@ -161,7 +227,7 @@ class GroupPlan:
         """``entries``: these shards (selected manifest entries) instead of those of ``split``."""
         if pairs < 1:
             raise ValueError("pairs must be >= 1")
-        self.ds, self.ps = _open(data_dir, pred_name)
+        self.ds, self.ps = _open(data_dir, pred_name, calib)
         self.size, self.calib, self.full = size, calib, full
         entries = self.ds.select(split=split) if entries is None else entries
         self.shards = [(e, p) for e in entries for p in [shard_plan(self.ds, self.ps, e, pairs)] if p]
