@@ -20,7 +20,7 @@ from tests.conftest import ROOT, TINY, render_jobs, run_process
 
 SCENES = ROOT / "blender_scenes"
 PAPER = SCENES / "paper.toml"
-HEIGHTS = [0.85, 1.426, 2.002, 2.578, 3.154, 3.73]
+HEIGHTS = np.linspace(0.85, 3.73232572555542, 6).tolist()  # the seed's, exactly
 TILT = 17.143
 
 
@@ -44,7 +44,7 @@ def test_paper_scene_values_and_families():
         counts[name] = len(views)
         assert sorted({v.position for v in views}) == list(range(positions))
         assert all(v.box == box for v in views)
-        assert sorted({round(v.cam2world[2, 3], 3) for v in views}) == HEIGHTS
+        assert sorted({v.cam2world[2, 3] for v in views}) == HEIGHTS  # exactly the seed's heights
         by_shot = {}
         for v in views:
             by_shot.setdefault(v.shot, []).append(v)
@@ -66,30 +66,49 @@ def test_paper_trunk_is_paper_with_trunk_only():
     assert trunk.camera_sets == {k: full.camera_sets[k] for k in ("cam", "box_cam", "box_ref")}
 
 
-def test_offsets_straight_away_once_per_position():
+def test_offsets_along_the_row_normal_once_per_position_not_re_aimed():
     cs = recipes.load(PAPER).camera_sets["cam"]
+    away_mode = replace(cs, shots=(replace(cs.shots[0], offset_mode="away"),))
     for seed in (0, 1, 7):
         views = [v for v in expand(cs, seed) if v.view == "c"]
+        radial = {v.shot: v for v in expand(away_mode, seed) if v.view == "c"}
         per_position = {}
         for v in views:
             off = v.cam2world[:3, 3] - _nominal(v)
-            away = _nominal(v) * [1, 1, 0] / 2.5
-            assert abs(off[2]) < 1e-12  # horizontal: the heights stay
-            length = float(off @ away)
-            assert np.allclose(off, length * away, atol=1e-12)  # straight away from the tree (the seed's +y)
+            assert off[0] == 0.0 and off[2] == 0.0  # along world y only: the heights stay
+            length = -float(off[1])  # away from the row's plane (-y here; the seed's cameras stand on its +y)
             assert 0.0 <= length <= 0.35
-            assert np.hypot(*v.cam2world[:2, 3]) >= 2.5 - 1e-12  # never closer than the set's distance
+            # not re-aimed: the rotation of the nominal pose (the same as without the offset)
+            assert np.array_equal(v.cam2world[:3, :3], radial[v.shot].cam2world[:3, :3])
+            # the same length as offset_mode = "away" draws, there along the arc's radius
+            r_off = radial[v.shot].cam2world[:3, 3] - _nominal(v)
+            assert np.linalg.norm(r_off) == pytest.approx(length, abs=1e-12)
+            assert np.allclose(r_off, length * _nominal(v) * [1, 1, 0] / 2.5, atol=1e-12)
             per_position.setdefault(v.position, []).append(length)
         assert len(per_position) == 10
         for lengths in per_position.values():  # shared by the six heights
             assert len(lengths) == 6 and max(lengths) - min(lengths) < 1e-12
         assert len({round(v[0], 9) for v in per_position.values()}) == 10
+        # at ±50° a part of the offset is sideways: the camera stands off its arc's radius
+        edge = [v for v in views if v.position in (0, 9)]
+        side = [abs(np.cross(_nominal(v)[:2] / 2.5, (v.cam2world[:3, 3] - _nominal(v))[:2])) for v in edge]
+        assert max(side) <= 0.35 * math.sin(math.radians(50)) + 1e-12 and max(side) > 0.0
     a = [v.cam2world for v in expand(cs, 3)]
     assert all(np.array_equal(x, y) for x, y in zip(a, [v.cam2world for v in expand(cs, 3)]))  # seeded
     # The old mode stays the default: an isotropic offset per shot.
     iso = replace(cs, shots=(replace(cs.shots[0], offset_mode="isotropic", orientation="look_at"),))
     offs = [v.cam2world[:3, 3] - _nominal(v) for v in expand(iso, 0) if v.view == "c"]
     assert any(abs(o[2]) > 1e-3 for o in offs) and not np.allclose(offs[0], offs[10])
+
+
+def test_row_normal_offset_with_look_at_keeps_the_nominal_aim():
+    cs = recipes.load(PAPER).camera_sets["arc"]
+    nominal = replace(cs, shots=(replace(cs.shots[0], offset_max=0.0),))
+    moved = replace(cs, shots=(replace(cs.shots[0], offset_mode="row_normal"),))
+    for a, b in zip(expand(nominal, 0), expand(moved, 0)):
+        assert np.array_equal(a.cam2world[:3, :3], b.cam2world[:3, :3])  # not re-aimed at the trunk
+        d = b.cam2world[:3, 3] - a.cam2world[:3, 3]
+        assert d[0] == 0.0 and d[2] == 0.0 and -0.35 <= d[1] <= 0.0
 
 
 def test_reference_orientation():
@@ -167,7 +186,7 @@ def test_new_options_keep_old_recipes_digests(tmp_path):
     ('[tree]\nkinds = []\n', "tree.kinds: must have at least 1 value"),
     ('[tree]\nkinds = ["trunk", "trunk"]\n', "tree.kinds: names a kind twice"),
     ('[box]\nmaterial = "gold"\n', "box.material: must be one of metal, noisy_metal"),
-    ('offset_mode = "sideways"\n', "offset_mode: must be one of isotropic, away"),
+    ('offset_mode = "sideways"\n', "offset_mode: must be one of isotropic, away, row_normal"),
     ('orientation = "reference"\ntarget_height = 1.0\n', "target_height: orientation = \"reference\""),
     ('pitch_down_deg = 3.0\n', "pitch_down_deg: only with orientation = \"reference\""),
 ])
@@ -305,6 +324,15 @@ offset_max = 0.2
 offset_mode = "away"
 stereo_baseline = 0.1
 stereo_centre = true
+[camera_sets.normal]
+[[camera_sets.normal.shots]]
+type = "arc"
+heights = [0.6]
+poses = 2
+half_angle_deg = 40.0
+distance = 1.6
+offset_max = 0.3
+offset_mode = "row_normal"
 [camera_sets.boxed]
 box = true
 [[camera_sets.boxed.shots]]
@@ -389,9 +417,26 @@ def test_rendered_box_centre_and_offsets(renders):
 
 
 @pytest.mark.blender
+def test_rendered_row_normal_offsets_are_not_re_aimed(renders):
+    # The seed's offsets: along -y here (its world +y), the camera keeping the nominal pose's rotation.
+    for shot, angle in ((0, -40.0), (1, 40.0)):
+        f = renders["full"][f"normal.{shot:04d}.c"]
+        a = math.radians(angle)
+        nominal = np.array([1.6 * math.sin(a), -1.6 * math.cos(a), 0.6])
+        c2w = f["cam2world"]
+        d = c2w[:3, 3] - nominal
+        assert abs(d[0]) < 1e-5 and abs(d[2]) < 1e-5 and -0.3 - 1e-5 <= d[1] < -1e-3
+        aim = camera.look_at(nominal, np.array([0.0, 0.0, 0.6]))[:3, :3]
+        assert np.allclose(c2w[:3, :3], aim, atol=1e-5)  # still facing the trunk axis from the nominal place
+        # so the trunk axis is off the image centre's column: the offset moved the camera sideways too
+        uv = camera.project(f["K"], c2w, np.array([[0.0, 0.0, 0.6]]))[0]
+        assert abs(uv[0] - (f["K"][0, 2])) > 1.0
+
+
+@pytest.mark.blender
 def test_trunk_only_frames(renders):
     full, trunk = renders["full"], renders["trunk"]
-    assert set(trunk) == {k for k in full if not k.startswith("boxed")}
+    assert set(trunk) == {k for k in full if not k.startswith(("boxed", "normal"))}
     occluded = 0
     for key, t in trunk.items():
         f = full[key]

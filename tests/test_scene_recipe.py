@@ -52,7 +52,7 @@ def test_shipped_recipes_load():
     views = expand(p.camera_sets["arc"], seed=0)
     assert len(views) == 60
     heights = sorted({round(v.cam2world[2, 3], 3) for v in expand(_no_offsets(p.camera_sets["arc"]), 0)})
-    assert heights[0] == 0.85 and heights[-1] == 3.73 and len(heights) == 6
+    assert heights[0] == 0.85 and heights[-1] == 3.732 and len(heights) == 6  # the seed's linspace(0.85, 3.7323…, 6)
     stereo = expand(p.camera_sets["arc_stereo"], seed=0)
     assert len(stereo) == 120 and {v.view for v in stereo} == {"l", "r"}
     assert all(v.box for v in expand(p.camera_sets["box"], 0))

@@ -17,6 +17,10 @@ BARKS = {
 }
 
 
+#: The seed's noise for its box material (Noise Texture inputs).
+NOISY_METAL_NOISE = {"Scale": 120.0, "Detail": 8.0, "Roughness": 0.55, "Distortion": 0.1}
+
+
 def _principled(mat):
     nodes = mat.node_tree.nodes
     return nodes.get("Principled BSDF") or nodes.new("ShaderNodeBsdfPrincipled")
@@ -63,8 +67,9 @@ def procedural_bark(name: str):
     return mat
 
 
-def image_bark(name: str, colour_path: str, normal_path: str, scale: float = 8.0):
-    """A user's bark images, box-projected on object coordinates (scaled: ``scale`` repeats per metre)."""
+def image_bark(name: str, colour_path: str, normal_path: str, scale: float):
+    """A user's bark images, box-projected on object coordinates (scaled: ``scale`` repeats per metre; the
+    seed's mapping scale is 0.35: one image over 2.9 m)."""
     mat = new_material(name)
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = _principled(mat)
@@ -116,15 +121,15 @@ def plain(name: str, colour, metallic: float = 0.0, roughness: float = 0.6):
 
 
 def noisy_metal(name: str = "box_noisy_metal"):
-    """The seed's box material: noise (object coordinates) into a colour ramp from (0.45, 0.47, 0.50) to
-    (0.80, 0.82, 0.85), metallic 1, roughness 0.25."""
+    """The seed's box material: noise (object coordinates; scale 120, detail 8, roughness 0.55, distortion
+    0.1) into a colour ramp from (0.45, 0.47, 0.50) to (0.80, 0.82, 0.85), metallic 1, roughness 0.25."""
     mat = new_material(name)
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = _principled(mat)
     coords = nodes.new("ShaderNodeTexCoord")
     noise = nodes.new("ShaderNodeTexNoise")
-    noise.inputs["Scale"].default_value = 40.0
-    noise.inputs["Detail"].default_value = 4.0
+    for key, value in NOISY_METAL_NOISE.items():
+        noise.inputs[key].default_value = value
     links.new(coords.outputs["Object"], noise.inputs["Vector"])
     ramp = _ramp(nodes, links, noise.outputs["Fac"], (0.45, 0.47, 0.50), (0.80, 0.82, 0.85))
     links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
@@ -136,7 +141,8 @@ def noisy_metal(name: str = "box_noisy_metal"):
 def scene_materials(bark: dict) -> dict:
     """Materials by the names render jobs use: bark, ground, post, wire, metal, noisy_metal, grey."""
     if bark.get("textures"):
-        b = image_bark(bark["name"], bark["textures"]["color"], bark["textures"]["normal"])
+        b = image_bark(bark["name"], bark["textures"]["color"], bark["textures"]["normal"],
+                       bark["texture_scale"])
     else:
         b = procedural_bark(bark["name"])
     return {

@@ -292,7 +292,7 @@ def build(recipe: SceneRecipe, tree, tree_path, cs: CameraSet, *, out_dir, seed:
         conventions=CONVENTIONS,
         settings=settings,
         lighting=light,
-        bark=Bark(name=material, textures=textures),
+        bark=Bark(name=material, textures=textures, texture_scale=recipe.tree.texture_scale),
         objects=objects,
         box=BoxAnchor(size=recipe.box.size, class_id=LABELS["box"], material=recipe.box.material) if cs.box else None,
         frames=frames,

@@ -267,10 +267,12 @@ class Textures:
 
 @dataclass(frozen=True)
 class Bark:
-    """The bark material: one of the procedural materials by ``name``, or a user's images."""
+    """The bark material: one of the procedural materials by ``name``, or a user's images (mapped at
+    ``texture_scale`` repeats per metre of object coordinates)."""
 
     name: str
     textures: Textures | None = None
+    texture_scale: float = 0.35
 
     def __post_init__(self):
         if isinstance(self.textures, dict):

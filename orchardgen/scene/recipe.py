@@ -25,7 +25,7 @@ SHOT_TYPES = ("levels", "arc", "multiview", "fixed", "sequence")
 SEQUENCE_PATHS = ("row", "arc")
 LOOKS = ("ahead", "tree")
 TREE_KINDS = ("trunk", "branch", "spur")
-OFFSET_MODES = ("isotropic", "away")
+OFFSET_MODES = ("isotropic", "away", "row_normal")
 ORIENTATIONS = ("look_at", "reference")
 BOX_MATERIALS = ("metal", "noisy_metal")
 CAMERA_MODELS = ("pinhole", "fisheye_equidistant", "fisheye_equisolid", "fisheye_polynomial")
@@ -123,6 +123,9 @@ class TreePlacement:
     # is at one end)
     kinds: tuple[str, ...] = opt(TREE_KINDS, choices=TREE_KINDS, min_len=1,
                                  doc="tree parts rendered (trunk only: the paper's TRUNK datasets)")
+    texture_scale: float = opt(0.35, lo=0.001, hi=1000, lo_open=True,
+                               doc="a user's bark images (--texture-dir): the mapping scale on object coordinates,"
+                               " repeats per metre (the seed's 0.35)")
 
     def config_check(self, t: Table) -> "TreePlacement":
         if len(set(self.kinds)) != len(self.kinds):
@@ -174,7 +177,8 @@ class ShotGen:
     half_angle_deg: float = opt(0.0, lo=0, hi=180)
     offset_max: float = opt(0.0, lo=0, hi=5)
     offset_mode: str = opt("isotropic", choices=OFFSET_MODES,
-                           doc="isotropic: any direction, per shot; away: straight away from the tree, per position")
+                           doc="isotropic: any direction, per shot; away: straight away from the tree, per position;"
+                           " row_normal: away from the row's plane (-y), per position, the camera not re-aimed (the seed's)")
     orientation: str = opt("look_at", choices=ORIENTATIONS,
                            doc="look_at: at the trunk axis; reference: the seed's (pitch_down_deg, yaw along the arc)")
     pitch_down_deg: float = opt(1.8, lo=-89, hi=89, doc="orientation = reference: below the horizontal")
@@ -308,7 +312,8 @@ class SceneRecipe:
 
 # Options added after recipes were first hashed, with their defaults: a recipe that leaves them at their
 # default keeps its digest (and its datasets' config hashes, so their builds resume).
-_LATER = {"trellis": {"tilt_with_tree": False}, "tree": {"toward_camera": False, "kinds": TREE_KINDS},
+_LATER = {"trellis": {"tilt_with_tree": False},
+          "tree": {"toward_camera": False, "kinds": TREE_KINDS, "texture_scale": 0.35},
           "box": {"material": "metal"}, "render": {"seed_per_frame": False}}
 _LATER_SHOT = {"offset_mode": "isotropic", "orientation": "look_at", "pitch_down_deg": 1.8, "path": "row", "step": 0.0,
                "count": 2, "start": None, "look": None, "jitter": 0.0, "jitter_deg": 0.0}

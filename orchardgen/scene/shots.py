@@ -34,10 +34,15 @@ camera set (generator after generator, from 0). ``View.position`` holds it; ``ar
 
 ``offset_max`` adds a seeded random offset to the rig position, depending on the seed and the camera set
 only (the same seed gives the same cameras for every tree): ``offset_mode = "isotropic"`` (the default)
-draws a uniform direction and a length uniform in [0, offset_max] per shot; ``"away"`` (the seed's) draws
+draws a uniform direction and a length uniform in [0, offset_max] per shot; ``"away"`` draws
 a length uniform in [0, offset_max] once per position, shared by its heights, straight away from the tree
 (horizontally, from the trunk axis, or a fixed camera's target, through the nominal position: the
-camera's backward direction for a level view), so no camera comes closer than the set's distance.
+camera's backward direction for a level view), so no camera comes closer than the set's distance;
+``"row_normal"`` (the seed's code: ``move_camera.py`` adds U(0, 0.35) m to its world +y, "farther from the tree",
+its cameras standing on +y; here they stand on −y) draws the same length once per position and adds it along
+−y, away from the row's plane, with the camera's rotation left as the nominal pose had it (not re-aimed: a
+camera off the arc's centre moves partly sideways, up to 0.35·sin 50° = 0.27 m at ±50°, so the trunk shifts in
+its frame).
 ``stereo_baseline`` splits a pose into views ``l`` and ``r`` at ∓baseline/2 along the camera's right axis
 (plus ``c`` at the pose itself with ``stereo_centre``, so mono and stereo frames of a rig share a pose); a
 mono pose is view ``c``.
@@ -102,13 +107,14 @@ def away_from_tree(position, target) -> np.ndarray | None:
     return d / n if np.isfinite(n) and n > 1e-9 else None
 
 
-def _away_offset(seed: int, camera_set: str, position: int, offset_max: float, away: np.ndarray) -> np.ndarray:
-    """``offset_mode = "away"``: length U(0, offset_max) drawn once per (seed, camera set, position)."""
+def _position_offset(seed: int, camera_set: str, position: int, offset_max: float, direction) -> np.ndarray:
+    """``offset_mode = "away"`` and ``"row_normal"``: ``direction`` times a length U(0, offset_max) drawn once per
+    (seed, camera set, position) (the same length in both modes)."""
     if offset_max <= 0:
         return np.zeros(3)
     rng = np.random.default_rng(np.random.SeedSequence(
         seed, spawn_key=(name_key(camera_set), name_key("away"), position)))
-    return away * rng.uniform(0.0, offset_max)
+    return np.asarray(direction, dtype=np.float64) * rng.uniform(0.0, offset_max)
 
 
 def reference_rotation(away: np.ndarray, pitch_down_deg: float) -> np.ndarray:
@@ -294,12 +300,17 @@ def expand(cs: CameraSet, seed: int, lenses: CameraLenses | None = None) -> list
                         raise InputError(f"{where}: the camera at {[float(v) for v in pos]} stands on the tree's"
                                          " vertical axis: no direction away from the tree")
                 if g.offset_mode == "away":
-                    off = _away_offset(seed, cs.name, base + local, g.offset_max, away)
+                    off = _position_offset(seed, cs.name, base + local, g.offset_max, away)
+                elif g.offset_mode == "row_normal":
+                    off = _position_offset(seed, cs.name, base + local, g.offset_max, (0.0, -1.0, 0.0))
                 else:
                     off = _offset(seed, cs.name, shot, g.offset_max)
                 if g.orientation == "reference":
                     rig = np.eye(4)
                     rig[:3, :3] = reference_rotation(away, g.pitch_down_deg)
+                    rig[:3, 3] = pos + off
+                elif g.offset_mode == "row_normal":  # not re-aimed: the nominal pose's rotation, moved
+                    rig = look_at(pos, target)
                     rig[:3, 3] = pos + off
                 elif g.type == "sequence":
                     rig = look_at(pos, target)
