@@ -9,18 +9,19 @@ and convolutions; interpolation, norms, activations and additions are not counte
 pass; the decoder's are the total less the encoder's (``backbone``), so both heads see the identical encoder
 outputs. The encoder runs eager attention here, so its FLOPs include the attention products.
 
-What 000 claims and what this measures (this machine's CPU, 2026-12-15): 000 (Figure 8, DA2-Small) reports
-95.54 % fewer decoder parameters and 56.99 % fewer decoder GFLOPs, and (Table 4) 24.79 M parameters for the
-whole DA2 and 22.18 M with Lite-FPNHead. Measured here: DPT neck + head 2,728,513 parameters, Lite-FPN (w64,
-"finest") 121,985: 95.53 % fewer, and whole models of 24.79 M and 22.18 M, as 000 gives them. The FLOPs differ:
-21.87 GFLOPs (DPT) against 1.28 (Lite-FPN), 94.1 % fewer, not 57 %. This head runs its output convolutions on
-the x4 level (4 x the patch grid: 148 x 148 at 518) and upsamples the one-channel depth to the input size, while
-DPT's head convolves 64 and 32 channels at the input size. 000 does not give its head's working resolution
-(p1 "is then bilinearly upsampled to the image-scale patch resolution" before the output head); run at 518 x 518,
-the output head's 3 x 3 convolution alone would cost 2 * 518^2 * 64 * 32 * 9 = 9.9 GFLOPs (by formula, not
-measured), about 11 GFLOPs in all, a reduction near 50 %, close to 000's figure. 000's whole-model GFLOPs
-(185.6 and 156.3) also imply an encoder count (~134 G) other than this counter's 93.4 G, so its counter counts
-other operations or another input size. Both the claim and the measurement are printed.
+What 000 claims and what this measures (this machine's CPU, 2026-12-24): 000 (Figure 8, DA2-Small) reports
+95.54 % fewer decoder parameters and 56.99 % fewer decoder GFLOPs, and (Table 4) 24.79 M parameters and 82.4
+GFLOPs for the whole DA2 against 22.18 M and 68.9 GFLOPs with Lite-FPNHead (Table 4's last column, 185.6 and
+156.3, is the model size in MB, not GFLOPs). Measured here: DPT neck + head 2,728,513 parameters, Lite-FPN
+(w64, "finest") 121,985: 95.53 % fewer, and whole models of 24.79 M and 22.18 M, as 000 gives them. The FLOPs
+depend on where the output head runs (``head_at``): with it on the x4 level (4 x the patch grid: 148 x 148 at
+518, the default), 21.87 GFLOPs (DPT) against 1.28 (Lite-FPN), 94.1 % fewer; in 000's order (p1 "bilinearly
+upsampled to the image-scale patch resolution and passed to a compact output head", ``head_at = "image"``),
+10.38 GFLOPs, 52.5 % fewer, near 000's 57 % (the head's 3 x 3 convolution at 518 x 518 alone is
+2 * 518^2 * 64 * 32 * 9 = 9.9 GFLOPs). 000's whole-model figures differ by 13.5 G where this counter's differ
+by 11.5 G (115.3 against 103.8); with its 56.99 % they imply a DPT decoder of about 23.7 G and an encoder of
+about 58.7 G, against this counter's 21.9 G and 93.4 G (2 FLOPs per multiply-add): 000's counter counts other
+operations or another input size. Both the claim and the measurement are printed.
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ def compare(size: int = 518, width: int = 64, hidden: int = 384, layers: int = 1
     dpt = da2_model(hidden, layers, heads)
     rows = {}
     for name, model in (("dpt", dpt), ("lite_fpn", LiteFPNDepth(dpt, width, "finest").eval()),
+                        ("lite_fpn_image", LiteFPNDepth(dpt, width, "finest", head_at="image").eval()),
                         ("lite_fpn_each", LiteFPNDepth(dpt, width, "each").eval())):
         total, enc = forward_flops(model, size)
         rows[name] = {"decoder_params": decoder_parameters(model), "decoder_flops": total - enc,
@@ -82,7 +84,8 @@ def compare(size: int = 518, width: int = 64, hidden: int = 384, layers: int = 1
     d, lite = rows["dpt"], rows["lite_fpn"]
     return {"size": size, "width": width, "hidden": hidden, "layers": layers, **rows,
             "param_reduction": 1 - lite["decoder_params"] / d["decoder_params"],
-            "flop_reduction": 1 - lite["decoder_flops"] / d["decoder_flops"]}
+            "flop_reduction": 1 - lite["decoder_flops"] / d["decoder_flops"],
+            "flop_reduction_image": 1 - rows["lite_fpn_image"]["decoder_flops"] / d["decoder_flops"]}
 
 
 def main():
@@ -93,15 +96,17 @@ def main():
     r = compare(args.size, args.width)
     print(f"ViT-S-shaped random DA2 (hidden {r['hidden']}, {r['layers']} layers), {r['size']}x{r['size']}, batch 1;"
           f" encoder {r['dpt']['encoder_flops'] / 1e9:.2f} GFLOPs")
-    for name, label in (("dpt", "DPT neck + head"), ("lite_fpn", f"Lite-FPN w{r['width']}, finest (000)"),
+    for name, label in (("dpt", "DPT neck + head"), ("lite_fpn", f"Lite-FPN w{r['width']}, finest, grid"),
+                        ("lite_fpn_image", f"Lite-FPN w{r['width']}, finest, image (000)"),
                         ("lite_fpn_each", f"Lite-FPN w{r['width']}, each (older)")):
         x = r[name]
-        print(f"  {label:28s} decoder {x['decoder_params'] / 1e6:7.3f} M params ({x['decoder_params']:,}),"
+        print(f"  {label:34s} decoder {x['decoder_params'] / 1e6:7.3f} M params ({x['decoder_params']:,}),"
               f" {x['decoder_flops'] / 1e9:7.2f} GFLOPs; whole model {x['params'] / 1e6:.2f} M")
     print(f"  Lite-FPN (000) vs DPT: {100 * r['param_reduction']:.2f} % fewer decoder parameters"
           f" (000 claims {100 * CLAIM_PARAM_REDUCTION:.2f} %),")
-    print(f"  {100 * r['flop_reduction']:.2f} % fewer decoder FLOPs (000 claims {100 * CLAIM_FLOP_REDUCTION:.2f} %:"
-          " its output head likely runs at a higher resolution; see the docstring)")
+    print(f"  {100 * r['flop_reduction']:.2f} % fewer decoder FLOPs with the output head on the x4 grid,"
+          f" {100 * r['flop_reduction_image']:.2f} % with it at the input size (000's order; 000 claims"
+          f" {100 * CLAIM_FLOP_REDUCTION:.2f} %)")
 
 
 if __name__ == "__main__":

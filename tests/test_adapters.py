@@ -129,6 +129,45 @@ def test_lite_fpn_finest_block_structure_shape_and_parameters():
         LiteFPNDepth(_tiny(), width=w, smoothing="last")
 
 
+def test_lite_fpn_head_at_image_is_000s_order_and_saved_models_keep_it(tmp_path):
+    """000's order: p1 upsampled to the input size, then the output head (the default runs the head on the x4
+    grid and upsamples the depth); the same parameters; a saved model loads with the place it was trained with,
+    one saved before the option as "grid"."""
+    from orchardgen.train.config import TrainConfig
+    from orchardgen.train.da2 import build_model
+    from orchardgen.train.litefpn import LiteFPNDepth
+    from orchardgen.train.loop import save_best
+
+    x = torch.randn(1, 3, 56, 84)  # a 4 x 6 patch grid: the x4 level is 16 x 24
+    seen = {}
+    for head_at in ("grid", "image"):
+        torch.manual_seed(1)
+        m = LiteFPNDepth(_tiny(), width=16, head_at=head_at).eval()
+        m.head.out[0].register_forward_hook(lambda mod, i, o, k=head_at: seen.__setitem__(k, tuple(i[0].shape[-2:])))
+        with torch.no_grad():
+            d = m(pixel_values=x).predicted_depth
+        assert d.shape == (1, 56, 84) and torch.all((d > 0) & (d < 20))
+        run = tmp_path / head_at
+        run.mkdir()
+        save_best(run, m, {"source": "tiny", "pretrained": False}, TrainConfig(head="lite_fpn", lite_fpn_width=16),
+                  0, {"val_rmse_per_image": 1.0})
+        meta = run / "best" / "orchardgen.json"
+        assert json.loads(meta.read_text())["model_info"]["lite_fpn_head_at"] == head_at
+        if head_at == "grid":  # a file from before the option: no key
+            doc = json.loads(meta.read_text())
+            del doc["model_info"]["lite_fpn_head_at"]
+            meta.write_text(json.dumps(doc))
+        loaded, _ = build_model(str(run))
+        assert loaded.head_at == head_at
+        with torch.no_grad():
+            assert torch.equal(loaded.eval()(pixel_values=x).predicted_depth, d)
+    assert seen == {"grid": (16, 24), "image": (56, 84)}
+    grid, image = (LiteFPNDepth(_tiny(), width=16, head_at=h) for h in ("grid", "image"))
+    assert sum(p.numel() for p in grid.parameters()) == sum(p.numel() for p in image.parameters())
+    with pytest.raises(ValueError, match="lite_fpn_head_at"):
+        LiteFPNDepth(_tiny(), width=16, head_at="patch")
+
+
 def test_saved_models_load_with_their_smoothing_and_old_files_as_each(tmp_path):
     from orchardgen.train.config import TrainConfig
     from orchardgen.train.da2 import build_model
@@ -185,9 +224,15 @@ def test_decoder_cost_bench_numbers():
     r = _bench().compare(size=56, width=16, hidden=48, layers=4, heads=2)
     assert r["lite_fpn"]["decoder_params"] == head_parameters(48, 16, "finest")
     assert r["lite_fpn_each"]["decoder_params"] == head_parameters(48, 16, "each")
-    for k in ("dpt", "lite_fpn", "lite_fpn_each"):
+    for k in ("dpt", "lite_fpn", "lite_fpn_image", "lite_fpn_each"):
         assert r[k]["decoder_flops"] > 0 and r[k]["encoder_flops"] == r["dpt"]["encoder_flops"] > 0
     assert 0 < r["param_reduction"] < 1 and 0 < r["flop_reduction"] < 1
+    assert r["lite_fpn_image"]["decoder_params"] == r["lite_fpn"]["decoder_params"]
+    # 000's order: the output head's 3 x 3 and 1 x 1 convolutions at the input size (2 FLOPs per multiply-add)
+    h = max(8, 16 // 2)
+    extra = 2 * 56 * 56 * (9 * 16 * h + h) - 2 * 16 * 16 * (9 * 16 * h + h)  # against the x4 grid (16 x 16)
+    assert r["lite_fpn_image"]["decoder_flops"] - r["lite_fpn"]["decoder_flops"] == extra
+    assert r["flop_reduction_image"] < r["flop_reduction"]
     # the 1x1 projections alone: 4 levels on the 4 x 4 patch grid, 2 FLOPs per multiply-add
     assert r["lite_fpn"]["decoder_flops"] > 4 * 2 * 16 * 48 * 16
 

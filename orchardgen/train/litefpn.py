@@ -17,15 +17,26 @@ replaced by
   - ``"each"`` (models saved before the option): a depthwise-separable 3×3 (with biases, no norms) then ReLU
     after the coarsest level and after each addition;
 
-* a small output head (3×3 conv, ReLU, 1×1 conv, sigmoid × max_depth), upsampled to the input size.
+* a small output head (3×3 conv, ReLU, 1×1 conv, sigmoid × max_depth), at one of two places (``head_at``):
+
+  - ``"grid"`` (the default, and every model saved before the option): on p1 at ×4 the patch grid (148 × 148
+    for a 518 crop), its one-channel depth then upsampled to the input size;
+  - ``"image"`` (000's order: "the refined feature is then bilinearly upsampled to the image-scale patch
+    resolution and passed to a compact output head"): p1 upsampled to the input size first, the head run
+    there. Same parameters; the head's 3×3 convolution then costs 2·H·W·9·w·h FLOPs (9.9 G at 518², w 64,
+    h 32): the decoder measures 10.4 GFLOPs at 518² against 1.28 G on the grid, a 52.5 % cut against DPT's
+    21.9 G where the grid gives 94 % (000 reports 57 %; bench/decoder_cost.py). Not the default: it costs 8×
+    the decoder FLOPs and much more activation memory at training crops, and a model saved before the option
+    must load as it was trained.
 
 Head parameters, with C the encoder width, w the head width and h = max(8, w // 2):
 4 (C w + w) + smoothing + 9 w h + h + h + 1, the smoothing being w² + 13 w for ``"finest"`` (dw 9 w,
 pw w², two norms 2 w each) and 4 (w² + 11 w) for ``"each"`` (see :func:`head_parameters`).
 
 Saved as ``config.json`` (the DA2 configuration, for the encoder) + ``model.safetensors`` (encoder and
-Lite-FPN weights) + ``orchardgen.json`` naming the head, its width and its smoothing (:func:`head_info`); a
-file without ``lite_fpn_smoothing`` predates the option and loads as ``"each"``.
+Lite-FPN weights) + ``orchardgen.json`` naming the head, its width, its smoothing and where its output head
+runs (:func:`head_info`); a file without ``lite_fpn_smoothing`` predates the option and loads as ``"each"``,
+one without ``lite_fpn_head_at`` as ``"grid"``.
 """
 
 from __future__ import annotations
@@ -41,6 +52,8 @@ from torch import nn
 SCALES = (4.0, 2.0, 1.0, 0.5)
 SMOOTHING = ("finest", "each")
 LEGACY_SMOOTHING = "each"  # what a saved model without the key holds
+HEAD_AT = ("grid", "image")
+LEGACY_HEAD_AT = "grid"  # what a saved model without the key holds
 GROUPS = 8
 
 
@@ -78,11 +91,13 @@ class SmoothBlock(nn.Module):
 
 
 class LiteFPNHead(nn.Module):
-    def __init__(self, in_dim: int, width: int, max_depth: float, smoothing: str = "finest"):
+    def __init__(self, in_dim: int, width: int, max_depth: float, smoothing: str = "finest", head_at: str = "grid"):
         super().__init__()
         if smoothing not in SMOOTHING:
             raise ValueError(f"lite_fpn_smoothing: must be one of {', '.join(SMOOTHING)}, got {smoothing!r}")
-        self.smoothing = smoothing
+        if head_at not in HEAD_AT:
+            raise ValueError(f"lite_fpn_head_at: must be one of {', '.join(HEAD_AT)}, got {head_at!r}")
+        self.smoothing, self.head_at = smoothing, head_at
         self.proj = nn.ModuleList([nn.Conv2d(in_dim, width, 1) for _ in SCALES])
         if smoothing == "finest":
             self.smooth = SmoothBlock(width)
@@ -106,6 +121,9 @@ class LiteFPNHead(nn.Module):
                 p = self.smooth[i](p)
         if not each:
             p = self.smooth(p)  # the finest level p1 only
+        if self.head_at == "image":  # 000's order: the feature to the input size, then the output head
+            p = F.interpolate(p, size=out_size, mode="bilinear", align_corners=False)
+            return (self.out(p) * self.max_depth)[:, 0]
         d = self.out(p) * self.max_depth
         return F.interpolate(d, size=out_size, mode="bilinear", align_corners=False)[:, 0]
 
@@ -122,15 +140,15 @@ class LiteFPNDepth(nn.Module):
 
     base_model_prefix = "backbone"  # what peft looks up on the models it wraps
 
-    def __init__(self, da2_model, width: int = 64, smoothing: str = "finest"):
+    def __init__(self, da2_model, width: int = 64, smoothing: str = "finest", head_at: str = "grid"):
         super().__init__()
         self.backbone = da2_model.backbone
         self.config = da2_model.config
         self.width = width
-        self.smoothing = smoothing
+        self.smoothing, self.head_at = smoothing, head_at
         self.patch = int(self.config.patch_size)
         self.head = LiteFPNHead(self.config.backbone_config.hidden_size, width, getattr(self.config, "max_depth", 20),
-                                smoothing)
+                                smoothing, head_at)
 
     def forward(self, pixel_values, **_):
         h, w = pixel_values.shape[-2:]
@@ -146,7 +164,7 @@ class LiteFPNDepth(nn.Module):
 
 def head_info(model: LiteFPNDepth) -> dict:
     """What ``orchardgen.json`` records so :func:`load` rebuilds the head."""
-    return {"lite_fpn_width": int(model.width), "lite_fpn_smoothing": model.smoothing}
+    return {"lite_fpn_width": int(model.width), "lite_fpn_smoothing": model.smoothing, "lite_fpn_head_at": model.head_at}
 
 
 def save(model: LiteFPNDepth, directory) -> None:
@@ -157,20 +175,25 @@ def save(model: LiteFPNDepth, directory) -> None:
               str(directory / "model.safetensors"))
 
 
+def _saved_info(directory) -> dict:
+    meta = Path(directory) / "orchardgen.json"
+    return json.loads(meta.read_text()).get("model_info", {}) if meta.is_file() else {}
+
+
 def saved_smoothing(directory) -> str:
     """The smoothing a saved model's ``orchardgen.json`` names (``"each"`` where it names none)."""
-    meta = Path(directory) / "orchardgen.json"
-    info = json.loads(meta.read_text()).get("model_info", {}) if meta.is_file() else {}
-    return info.get("lite_fpn_smoothing", LEGACY_SMOOTHING)
+    return _saved_info(directory).get("lite_fpn_smoothing", LEGACY_SMOOTHING)
 
 
 def load(directory, width: int, smoothing: str | None = None) -> LiteFPNDepth:
-    """A saved Lite-FPN model; ``smoothing`` None: the one its ``orchardgen.json`` records."""
+    """A saved Lite-FPN model; ``smoothing`` None: the one its ``orchardgen.json`` records (and always the
+    output head's place it records)."""
     from safetensors.torch import load_file
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
     directory = Path(directory)
     cfg = DepthAnythingConfig.from_pretrained(str(directory), local_files_only=True)
-    m = LiteFPNDepth(DepthAnythingForDepthEstimation(cfg), width, smoothing or saved_smoothing(directory))
+    m = LiteFPNDepth(DepthAnythingForDepthEstimation(cfg), width, smoothing or saved_smoothing(directory),
+                     _saved_info(directory).get("lite_fpn_head_at", LEGACY_HEAD_AT))
     m.load_state_dict(load_file(str(directory / "model.safetensors")))
     return m
