@@ -526,3 +526,11 @@ def test_selecting_positions_views_and_seeded_splits(tmp_path):
     d = s["depth"].numpy()
     assert s["masks"].shape[0] == 5 and np.array_equal(s["masks"][4].numpy(), (d >= 0.05) & (d <= 20.0))
     assert s["masks"][4].sum() > s["masks"][1].sum() > 0
+
+
+def test_paper_da2_config_is_the_seeds_fp32_range_and_spur_target():
+    from orchardgen.train import config as train_config
+
+    t = train_config.load(ROOT / "configs" / "paper" / "train_da2_vitl.toml")
+    # fp32 (no autocast) on GT in [0.001, 20] m as the seed trained; SPUR's target is the whole tree
+    assert (t.amp, tuple(t.depth_range), t.target) == (False, (0.001, 20.0), "tree")
