@@ -130,3 +130,39 @@ def test_relative_and_disparity_sets_are_refused_without_a_calibration(kind):
         check_input_kind(_PS(kind), {"alpha": 1.0, "beta": 0.0, "space": "depth"})
     check_input_kind(_PS("metric"), None)
     check_input_kind(_PS("metric"), {"alpha": 1.0, "beta": 0.0, "space": "depth", "kind": "metric"})
+
+
+@pytest.mark.blender
+def test_refine_train_refuses_a_relative_set_in_one_line(ref, tmp_path, cli):
+    import shutil
+
+    from orchardgen import dataset
+    from orchardgen.depth.predictions import Writer
+    from orchardgen.refine.data import view_groups
+
+    name = "refine_rel"
+    ds = dataset.open(ref)
+    shutil.rmtree(ref / "predictions" / name, ignore_errors=True)
+    w = Writer(ref, name, "relative", {"test": True})
+    for e in ds.shards:  # relative depth: twice the metres
+        w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, 2.0 * f["depth"], 10.0))
+                                    for f in ds.frames(split=e["split"], tree=e["tree_id"], camera_set=e["camera_set"],
+                                                       material=e["material"])))
+    w.finish([], [])
+    try:
+        out = tmp_path / "run"
+        res = cli("refine", "train", "--data", ref, "--pred", name, "--out", out, "--epochs", "1", "--size", "80x56")
+        assert res.exit_code == 2
+        assert res.stderr == (f"orchardgen: error: --pred: {name}: holds relative depth, not metres; the refiners take"
+                              " metric depth: give --calib with a calibration fit on it, or a calibrated set"
+                              " (orchardgen calibrate apply)\n")
+        assert not out.exists()  # nothing half-written
+        with pytest.raises(InputError, match="holds relative depth"):
+            next(view_groups(ref, "train", name, 1, (80, 56)))
+        # converted through a calibration fit on relative maps (d = α·x + β): metres again
+        g = next(view_groups(ref, "train", name, 1, (80, 56),
+                             {"alpha": 0.5, "beta": 0.0, "space": "depth", "kind": "relative"}))
+        valid = g["gt"] > 0
+        assert np.median(np.abs(g["depth_in"][:, 0][valid] / g["gt"][valid] - 1)) < 1e-3
+    finally:
+        shutil.rmtree(ref / "predictions" / name, ignore_errors=True)
