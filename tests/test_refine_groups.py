@@ -153,9 +153,11 @@ def test_refine_train_refuses_a_relative_set_in_one_line(ref, tmp_path, cli):
         out = tmp_path / "run"
         res = cli("refine", "train", "--data", ref, "--pred", name, "--out", out, "--epochs", "1", "--size", "80x56")
         assert res.exit_code == 2
-        assert res.stderr == (f"orchardgen: error: --pred: {name}: holds relative depth, not metres; the refiners take"
-                              " metric depth: give --calib with a calibration fit on it, or a calibrated set"
-                              " (orchardgen calibrate apply)\n")
+        errors = [line for line in res.stderr.splitlines() if line.startswith("orchardgen: error:")]
+        assert errors == [f"orchardgen: error: --pred: {name}: holds relative depth, not metres; the refiners take"
+                          " metric depth: give --calib with a calibration fit on it, or a calibrated set"
+                          " (orchardgen calibrate apply)"]
+        assert res.stderr.endswith(errors[0] + "\n")  # the last line (after the refiner's size line), no traceback
         assert not out.exists()  # nothing half-written
         with pytest.raises(InputError, match="holds relative depth"):
             next(view_groups(ref, "train", name, 1, (80, 56)))
@@ -163,6 +165,7 @@ def test_refine_train_refuses_a_relative_set_in_one_line(ref, tmp_path, cli):
         g = next(view_groups(ref, "train", name, 1, (80, 56),
                              {"alpha": 0.5, "beta": 0.0, "space": "depth", "kind": "relative"}))
         valid = g["gt"] > 0
-        assert np.median(np.abs(g["depth_in"][:, 0][valid] / g["gt"][valid] - 1)) < 1e-3
+        ratio = np.median(g["depth_in"][:, 0][valid] / g["gt"][valid])  # bilinear input against nearest GT
+        assert 0.97 < ratio < 1.03  # metres, not the set's twice-metres
     finally:
         shutil.rmtree(ref / "predictions" / name, ignore_errors=True)
