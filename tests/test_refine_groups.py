@@ -110,6 +110,9 @@ def test_two_view_rigs_and_datasets_without_positions():
     assert _orders(views, 2) == [[0, 1, 2, 3], [1, 0, 2, 3], [2, 3, 0, 1], [3, 2, 0, 1]]  # no positions: one height
     assert _orders(views, 2, {0: 0, 1: 1}) == []  # two heights: no neighbour at the same height
     assert _orders(views, 3) == []
+    # a group id over several shots (a sequence's) is no rig: never a group, as before
+    seq = [view(f"s{i}.{v}", "s", v, float(i), i) for i in range(3) for v in ("l", "r")]
+    assert _orders(seq, 1) == []
 
 
 class _PS:

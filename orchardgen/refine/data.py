@@ -86,10 +86,11 @@ def shot_levels(info: dict | None) -> dict[int, int] | None:
 
 
 def _pair(views: list[dict], members: list[int]) -> list[int] | None:
-    """The stereo pair of a rig (view indices, l before r), or None when the rig has none."""
-    by_view = {views[k]["view"]: k for k in members}
-    if "l" in by_view and "r" in by_view:
-        return [by_view["l"], by_view["r"]]
+    """The stereo pair of a rig (view indices, l before r), or None when the rig has none (a group id that
+    spans several shots, such as a sequence's, is not a rig)."""
+    names = [views[k]["view"] for k in members]
+    if names.count("l") == 1 and names.count("r") == 1 and len(members) <= 3:
+        return [members[names.index("l")], members[names.index("r")]]
     if len(members) == 2:
         return sorted(members, key=lambda k: views[k]["view"])
     return None
