@@ -40,7 +40,8 @@ MATERIALS = ["bark_brown", "bark_brown_02", "willow_bark", "willow_bark_02"]
 #: The seed's per-position families: cam1..cam10, box_cam1..box_cam8 (with the box), box (no box object).
 PER_POSITION_SETS = [(f"cam{i}", False) for i in range(1, 11)] + [(f"box_cam{i}", True) for i in range(1, 9)] \
     + [("box_ref", False)]
-HEIGHTS = [0.85, 1.426, 2.002, 2.578, 3.154, 3.73]
+HEIGHTS = [0.85, 1.426465145111084, 2.002930290222168, 2.579395435333252, 3.1558605804443363, 3.73232572555542]
+"""The seed's heights: ``linspace(0.85, 3.73232572555542, 6)``."""
 
 
 LAST = {"cpu": 0.0}  # CPU seconds of the last cli() call (its process and the workers it waited for)
@@ -73,7 +74,8 @@ def write_trees(out: Path, n: int, arch: str = "envy", seed: int = 7) -> Path:
 
 def per_position_scene(path: Path, sets=PER_POSITION_SETS, heights=HEIGHTS, stereo: bool = True) -> Path:
     """The paper's scene (blender_scenes/paper.toml, up to its camera sets) with one camera set per camera
-    position: ``levels`` shots (6 heights, offset away from the tree, the seed's orientation, stereo + centre)."""
+    position: ``levels`` shots (6 heights, the seed's offset along the row normal and orientation, stereo +
+    centre)."""
     text = (ROOT / "blender_scenes" / "paper.toml").read_text()
     head = text[:text.index("[camera_sets.")]
     head = head.replace('name = "paper"', 'name = "paper_per_position"')
@@ -81,7 +83,7 @@ def per_position_scene(path: Path, sets=PER_POSITION_SETS, heights=HEIGHTS, ster
     for name, box in sets:
         out.append(f"[camera_sets.{name}]\n" + ("box = true\n" if box else ""))
         out.append(f"[[camera_sets.{name}.shots]]\ntype = \"levels\"\nheights = {json.dumps(heights)}\n"
-                   "distance = 2.5\noffset_max = 0.35\noffset_mode = \"away\"\norientation = \"reference\"\n"
+                   "distance = 2.5\noffset_max = 0.35\noffset_mode = \"row_normal\"\norientation = \"reference\"\n"
                    "pitch_down_deg = 1.8\n"
                    + ("stereo_baseline = 0.24\nstereo_centre = true\n" if stereo else "") + "\n")
     path.write_text("".join(out))
