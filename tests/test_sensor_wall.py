@@ -5,9 +5,9 @@ The scene (tests/data/sensor_wall_scene.toml) is a 0.12 m stereo rig (320×240, 
 wall at three distances, rendered once per session in one Blender process. No recipe field makes a textured wall, so
 the test puts one in through the render job: the box anchor (posed per frame by its matrix, so its object
 coordinates — which the image-texture bark material projects — are its own), a thin slab scaled ×10 to a
-4 m × 3 m wall, textured with a high-contrast multi-octave noise image written here (the bark material repeats its
-image 8 times per object-metre: ×10 makes the repeat 1.25 m, wider than any disparity searched), with a flat normal
-map. The wall is turned 12° about the vertical from fronto-parallel, so that each view spans a few pixels of
+4 m × 3 m wall, textured with a high-contrast multi-octave noise image written here (mapped at ``texture_scale`` 8
+repeats per object-metre, not the 0.35 of the seed's bark: ×10 makes the repeat 1.25 m, wider than any disparity
+searched), with a flat normal map. The wall is turned 12° about the vertical from fronto-parallel, so that each view spans a few pixels of
 disparity (SGBM's sub-pixel estimate is biased towards whole pixels; one exact disparity per view would measure
 that bias, not the spread). The baseline and focal length come from the frames' own K and poses.
 """
@@ -55,7 +55,8 @@ def wall_pairs(tmp_path_factory):
     def edit(job):
         job["objects"] = []  # no tree
         job["bark"] = {"name": "wall_noise", "textures": {"color": str(tex / "wall_color.png"),
-                                                           "normal": str(tex / "wall_normal.png")}}
+                                                           "normal": str(tex / "wall_normal.png")},
+                       "texture_scale": 8.0}
         job["box"] = {"size": [0.4, 0.004, 0.3], "class_id": frames.LABELS["ground"], "material": "bark"}
         for fr in job["frames"]:
             fr["box_to_world"] = wall.tolist()
