@@ -12,6 +12,18 @@
     ds.frames(camera_set=["cam[0:4]", "box_cam[0:4]"])      # camera positions 0-3 of two sets
     ds.select(camera_set="cam", views="one-per-rig")        # one view of each stereo rig, seeded
 
+The user-facing side is a sequence of frames (:class:`Frames`)::
+
+    len(ds), ds[0], [f.frame_id for f in ds]                 # every frame, in manifest and file order
+    val = ds.where(split="validation", camera_set="box_stereo", view="l")   # "validation" = "val"
+    f = val[0]; f["depth"][f["depth"] == 0] = float("nan")   # writable float32 metres
+
+A frame (:class:`orchardgen.dataset.columns.Frame`) holds ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32
+metres (0 = no surface; writable), ``labels`` (H, W) uint8, ``K`` (3, 3), ``cam2world`` (4, 4), ``tree_to_world``,
+``box_to_world``, ``part_ids``/``cylinder_ids`` (int32), ``radius`` (float32) and ``parts`` where the shard has
+the pruning ground truth, ``meta`` (the frame's full metadata) and every scalar column (ids, ``shot``,
+``view``, sizes, ``camera_model``, ``depth_kind``, ...).
+
 Camera sets may carry position ranges and ``views`` picks one view per rig (:mod:`orchardgen.dataset.select`);
 an entry of :meth:`Dataset.select` then holds ``shots`` / ``views`` and the ``rows`` it keeps, and
 :meth:`Dataset.rows` reads only those rows.
@@ -35,6 +47,9 @@ from orchardgen.dataset import shard as shards
 from orchardgen.errors import InputError
 
 DEPTH_KINDS = ("planar", "range")
+#: Split names as Hugging Face names them → the name a dataset may use instead (``ds.where(split="validation")``
+#: selects a dataset's ``val`` split, and the other way round).
+SPLIT_ALIASES = {"validation": "val", "val": "validation"}
 #: What pyarrow raises for a damaged Parquet file (no footer, truncated, a page whose checksum fails).
 PARQUET_ERRORS = (OSError, pa.ArrowException)
 
@@ -56,6 +71,32 @@ class Dataset:
     def __len__(self) -> int:
         return self.manifest["totals"]["frames"]
 
+    def split_name(self, split):
+        """A split name (or a list of them) as this dataset spells it: ``validation`` → ``val`` where the dataset
+        has ``val`` and no ``validation`` (and the other way round); other names unchanged, None stays None."""
+        if split is None:
+            return None
+        if isinstance(split, (list, tuple, set)):
+            return [self.split_name(s) for s in split]
+        if split not in self.splits and SPLIT_ALIASES.get(split) in self.splits:
+            return SPLIT_ALIASES[split]
+        return split
+
+    def where(self, split=None, tree=None, camera_set=None, material=None, view=None, views: str = "all",
+              view_seed: int = 0, depth_kind: str | None = None) -> Frames:
+        """The matching frames as a sequence (:class:`Frames`: ``len``, ``[i]``, iteration). Each keyword takes a
+        name or a list of names (None: all); ``split`` also as Hugging Face names it (``validation`` for ``val``);
+        ``view`` is the frame's view (``c``, ``l``, ``r`` or a multi-view index); ``camera_set``, ``views``,
+        ``view_seed`` and ``depth_kind`` as in :meth:`frames`."""
+        return Frames(self, dict(split=split, tree=tree, camera_set=camera_set, material=material, views=views,
+                                 view_seed=view_seed), view, depth_kind)
+
+    def __getitem__(self, i: int) -> cols.Frame:
+        return self.where()[i]
+
+    def __iter__(self) -> Iterator[cols.Frame]:
+        return iter(self.where())
+
     def select(self, split=None, tree=None, camera_set=None, material=None, views: str = "all",
                view_seed: int = 0) -> list[dict]:
         """Manifest entries of the shards that match (None matches everything; lists allowed). ``camera_set``
@@ -68,6 +109,7 @@ class Dataset:
             raise InputError(f"views: must be one of {', '.join(sel.VIEW_MODES)}, got {views!r}")
         selectors = sel.parse_camera_sets(camera_set)
         names = None if selectors is None else [s.name for s in selectors]
+        split = self.split_name(split)
 
         def ok(value, want):
             return want is None or value == want or (isinstance(want, (list, tuple, set)) and value in want)
@@ -209,7 +251,7 @@ class Dataset:
         return out
 
     def get(self, frame_id: str) -> dict:
-        """One decoded frame by id."""
+        """One decoded frame by id (its depth writable, as :meth:`where`'s frames)."""
         if self._index is None:
             self._index = self._build_index()
         if frame_id not in self._index:
@@ -224,7 +266,7 @@ class Dataset:
                     row = pf.read_row_group(rg, use_threads=False).slice(i - rows_before, 1).to_pylist()[0]
                 except PARQUET_ERRORS as exc:
                     raise InputError(_damaged(self.path(entry), exc)) from None
-                return self._decode(entry, self._checked(entry, row))
+                return writable(self._decode(entry, self._checked(entry, row)))
             rows_before += n
         raise KeyError(frame_id)
 
@@ -241,6 +283,102 @@ class Dataset:
                 members.append(self._decode(entry, row))
             if members:
                 yield members
+
+
+class Frames:
+    """A selection of a dataset's frames as a sequence: ``len(v)``, ``v[i]`` (negative too), ``for f in v``, in
+    manifest and file order (:meth:`Dataset.where`). Frames are decoded on access; their depth (float32 metres) is a
+    writable copy. Iterating reads each shard once, a row group at a time; ``v[i]`` reads the row group holding
+    frame i (the last one read is kept, so consecutive indices decode each row group once)."""
+
+    def __init__(self, ds: Dataset, filters: dict, view=None, depth_kind: str | None = None):
+        if depth_kind not in (None, *DEPTH_KINDS):
+            raise InputError(f"depth_kind: must be planar or range, got {depth_kind!r}")
+        self.ds, self.filters, self.depth_kind = ds, filters, depth_kind
+        self.view = None if view is None else {view} if isinstance(view, str) else set(view)
+        self.entries = ds.select(**filters)
+        self._rows: list[tuple[int, int]] | None = None  # (entry index, row in its file) of each frame
+        self._cached: tuple | None = None  # (entry index, row group, first row, table)
+
+    def _index(self) -> list[tuple[int, int]]:
+        if self._rows is None:
+            rows = []
+            for k, e in enumerate(self.entries):
+                t = self.ds._table(e, ["view"])
+                keep = np.ones(t.num_rows, bool)
+                mask = self.ds._mask(e)
+                if mask is not None:
+                    keep &= mask
+                if self.view is not None:
+                    keep &= np.isin(np.asarray(t.column("view").to_pylist(), object), list(self.view))
+                rows += [(k, int(j)) for j in np.flatnonzero(keep)]
+            self._rows = rows
+        return self._rows
+
+    def __len__(self) -> int:
+        if self._rows is None and self.view is None:
+            return sum(int(e["rows"]) for e in self.entries)
+        return len(self._index())
+
+    def __getitem__(self, i: int) -> cols.Frame:
+        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+            raise TypeError(f"frame index must be an integer, got {type(i).__name__}")
+        rows = self._index()
+        if not -len(rows) <= i < len(rows):
+            raise IndexError(f"frame index {i} out of range for {len(rows)} frames")
+        k, j = rows[int(i)]
+        entry = self.entries[k]
+        c = self._cached
+        if c is None or c[0] != k or not c[2] <= j < c[2] + c[3].num_rows:
+            pf = self.ds._open(entry)
+            first = 0
+            for rg in range(pf.num_row_groups):
+                n = pf.metadata.row_group(rg).num_rows
+                if j < first + n:
+                    break
+                first += n
+            try:
+                table = pf.read_row_group(rg, use_threads=False)
+            except PARQUET_ERRORS as exc:
+                raise InputError(_damaged(self.ds.path(entry), exc)) from None
+            c = self._cached = (k, rg, first, table)
+        row = c[3].slice(j - c[2], 1).to_pylist()[0]
+        return self._finish(self.ds._decode(entry, self.ds._checked(entry, row)))
+
+    def _finish(self, f: cols.Frame) -> cols.Frame:
+        if self.depth_kind and "depth" in f and f.get("depth_kind", "planar") != self.depth_kind:
+            f["depth"] = convert_depth(f, self.depth_kind)
+            f["depth_kind"] = self.depth_kind
+        return writable(f)
+
+    def __iter__(self) -> Iterator[cols.Frame]:
+        for e in self.entries:
+            for f in self.ds.rows(e):
+                if self.view is None or f["view"] in self.view:
+                    yield self._finish(f)
+
+    def frame_ids(self) -> list[str]:
+        """The frame ids, in order (reads only the id column)."""
+        out = []
+        for k, e in enumerate(self.entries):
+            ids_ = self.ds._table(e, ["frame_id"]).column("frame_id").to_pylist()
+            out += [ids_[j] for kk, j in self._index() if kk == k]
+        return out
+
+    def __repr__(self) -> str:
+        shown = {k: v for k, v in self.filters.items() if v is not None and (k, v) not in (("views", "all"),
+                                                                                          ("view_seed", 0))}
+        if self.view is not None:
+            shown["view"] = sorted(self.view)
+        return f"<orchardgen frames of {self.ds.root.name}: {len(self)} frames {shown or ''}>"
+
+
+def writable(f: cols.Frame) -> cols.Frame:
+    """``f`` with its depth as a writable array (the reader's decode is a read-only view of the shard's buffer)."""
+    d = f.get("depth")
+    if isinstance(d, np.ndarray) and not d.flags.writeable:
+        f["depth"] = d.copy()
+    return f
 
 
 def _first_line(exc: BaseException) -> str:
