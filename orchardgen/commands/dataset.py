@@ -1,4 +1,4 @@
-"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export."""
+"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export, view."""
 
 from __future__ import annotations
 
@@ -288,24 +288,30 @@ def preview_cmd(data, out, per_shard) -> None:
 
 @group.command("export")
 @click.argument("data")
-@click.option("--out", required=True, help="Directory for per-frame files (or images/ and annotations.json).")
-@click.option("--split")
+@click.option("--out", required=True, help="New (or empty) folder for the export; written beside it, then renamed.")
+@click.option("--split", help="Only this split (validation = val).")
 @click.option("--tree")
 @click.option("--camera-set")
-@click.option("--format", "fmt", type=click.Choice(["files", "coco"]), default="files", show_default=True,
-              help="files: per-frame files; coco: COCO instance segmentation of the tree parts (RLE masks,"
-                   " cut points as keypoints).")
-def export_cmd(data, out, split, tree, camera_set, fmt) -> None:
-    """Per-frame files (RGB PNG, depth EXR, labels PNG, parts EXR, JSON) for tools that want files, or COCO."""
+@click.option("--format", "fmt", type=click.Choice(["files", "hf", "webdataset", "coco"]), default="files",
+              show_default=True,
+              help="files: split folders of PNG/TIFF files and index.json; hf: Parquet with Hugging Face features and"
+                   " a dataset card (datasets.load_dataset(OUT)); webdataset: tar shards per split; coco: COCO"
+                   " instance segmentation of the tree parts (RLE masks, cut points as keypoints).")
+@click.option("--depth-format", type=click.Choice(["tiff", "png16", "exr"]), default="tiff", show_default=True,
+              help="--format files: depth as float32 TIFF (metres), 16-bit PNG (millimetres) or EXR (channel Y).")
+def export_cmd(data, out, split, tree, camera_set, fmt, depth_format) -> None:
+    """Export frames for other tools: per-frame files, Hugging Face Parquet, WebDataset tars or COCO."""
     from orchardgen.dataset import export
 
+    opts = {"depth_format": depth_format} if fmt == "files" else {}
+    res = export.export(data, out, fmt, split=split, tree=tree, camera_set=camera_set, **opts)
+    extra = ""
     if fmt == "coco":
-        res = export.export_coco(data, out, split=split, tree=tree, camera_set=camera_set)
-        click.echo(f"exported {res['images']} images, {res['annotations']} part annotations to {res['path']}"
-                   + (f" ({res['skipped']} frames without pruning ground truth left out)" if res["skipped"] else ""))
-        return
-    n = export.export_files(data, out, split=split, tree=tree, camera_set=camera_set)
-    click.echo(f"exported {n} frames to {out}")
+        extra = (f", {res['annotations']} part annotations (at most {res['max_annotations_per_image']} per image)"
+                 + (f"; {res['skipped']} frames without pruning ground truth left out" if res["skipped"] else ""))
+    elif "splits" in res:
+        extra = " (" + ", ".join(f"{k} {v}" for k, v in res["splits"].items()) + ")"
+    click.echo(f"exported {res['frames']} frames as {fmt} to {res['path']}{extra}")
 
 
 @group.command("rectify")

@@ -1,134 +1,90 @@
-"""``dataset export``: a dataset's frames as per-frame files, or as COCO instance segmentation.
+"""``dataset export``: a dataset's frames in the formats other tools read.
 
-* ``files`` (:func:`export_files`): the render layout (:mod:`orchardgen.frames`): RGB PNG, depth EXR, labels
-  PNG, JSON, and where the frame has its pruning ground truth ``<frame_id>.parts.exr`` and ``parts`` in the JSON.
-* ``coco`` (:func:`export_coco`): ``DIR/images/<frame_id>.png`` and ``DIR/annotations.json`` in COCO's
-  instance-segmentation format, as ``pycocotools``, Detectron2 and YOLO converters read it: categories
-  ``trunk`` (1), ``branch`` (2), ``spur`` (3) (the label ids); one annotation per part seen in the frame
-  (``pixels`` > 0) with its mask as compressed RLE (``segmentation``), ``area`` = its pixel count, ``bbox``,
-  ``iscrowd`` 0, and its cut point as the one keypoint ``cut_point``: ``[u, v, 2]`` visible, ``[u, v, 1]`` in
-  the frame but hidden, ``[0, 0, 0]`` none (the trunk) or outside the frame; ``u, v`` in pixel-index
-  coordinates (pixel centres at integers, as COCO keypoints and OpenCV). Each annotation also carries
-  ``part``, ``part_id``, ``base_diameter``, ``length``, ``cut_point_depth`` and ``cut_point_world``; each
-  image ``frame_id``, ``tree_id``, ``split``, ``camera_set``. Frames without pruning ground truth (shards
-  before ``orchardgen.shard/3``) are left out and counted.
+* ``files`` (:mod:`orchardgen.dataset.export_files`): split folders of per-frame files (PNG RGB and labels, float32
+  TIFF depth or 16-bit millimetre PNG or EXR, part maps, JSON) and an ``index.json`` with every frame's files, K
+  and pose: OpenCV, PIL and imageio read every file with the right values.
+* ``hf`` (:mod:`orchardgen.dataset.export_hf`): Parquet with Hugging Face features and a dataset card:
+  ``datasets.load_dataset(OUT)`` gives ``train`` / ``validation`` / ``test`` with ``Image`` and ``Array2D`` columns.
+* ``webdataset`` (:mod:`orchardgen.dataset.export_wds`): tar shards per split, written by ``webdataset``'s
+  own ``ShardWriter``, for streaming (``webdataset.WebDataset(urls).decode("rgb8")``).
+* ``coco`` (:mod:`orchardgen.dataset.export_coco`): COCO instance segmentation of the tree parts.
+
+Every export is written into a staging folder beside ``OUT`` (``.OUT.partial~``) and renamed to ``OUT`` when it is
+complete: ``OUT`` is complete or absent. An ``OUT`` that exists and is not empty is refused (one line, exit 2).
 """
 
 from __future__ import annotations
 
-import json
+import os
+import shutil
 from pathlib import Path
 
-import numpy as np
-
-from orchardgen import atomic, frames, ids
 from orchardgen.errors import InputError
 
-FORMATS = ("files", "coco")
-CATEGORIES = [{"id": 1, "name": "trunk"}, {"id": 2, "name": "branch"}, {"id": 3, "name": "spur"}]
-CATEGORY_OF_KIND = {c["name"]: c["id"] for c in CATEGORIES}
+FORMATS = ("files", "hf", "webdataset", "coco")
+#: Hugging Face's split names for orchardgen's (others are kept as they are).
+HF_SPLITS = {"train": "train", "val": "validation", "validation": "validation", "test": "test"}
 
 
-def export_files(data_dir, out, split=None, tree=None, camera_set=None) -> int:
-    """Per-frame files of the matching frames; returns how many."""
+def staging_dir(out: Path) -> Path:
+    return out.parent / f".{out.name}.partial~"
+
+
+def export(data_dir, out, fmt: str, split=None, tree=None, camera_set=None, **options) -> dict:
+    """Export the frames ``split``/``tree``/``camera_set`` select (as :meth:`Dataset.where`) as ``fmt`` into
+    ``out``; returns the format's summary (``frames`` and what else it counts, ``path``)."""
     from orchardgen import dataset
 
+    if fmt not in FORMATS:
+        raise InputError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
     ds = dataset.open(data_dir)
-    n = 0
-    for f in ds.frames(split=split, tree=tree, camera_set=camera_set):
-        meta = dict(f["meta"])
-        instances = None
-        if f.get("part_ids") is not None:
-            instances = {k: f[k] for k in frames.INSTANCE_CHANNELS}
-            meta["parts"] = f.get("parts")
-        frames.write(out, f["frame_id"], f["rgb"], f["depth"], f["labels"], meta, instances=instances)
-        n += 1
-    return n
+    frames = ds.where(split=split, tree=tree, camera_set=camera_set)
+    if len(frames) == 0:
+        raise InputError(f"{data_dir}: no frames match the selection (split {split}, tree {tree},"
+                         f" camera set {camera_set})")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"--out: {out}: exists and is not an empty folder")
+    stage = staging_dir(out)
+    try:
+        if stage.exists():
+            shutil.rmtree(stage)  # a killed export's leftovers
+        stage.mkdir(parents=True)
+    except OSError as exc:
+        raise InputError(f"--out: {out}: cannot write there ({exc.strerror or exc})") from None
+    try:
+        summary = _writer(fmt)(ds, frames, stage, **options)
+        if out.exists():
+            out.rmdir()
+        os.rename(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return {**summary, "path": str(out)}
 
 
-def _boxes(part_ids: np.ndarray) -> dict[int, tuple[int, int, int, int]]:
-    """id → (y0, y1, x0, x1) bounding slices of each non-zero id."""
-    v, u = np.nonzero(part_ids)
-    if v.size == 0:
-        return {}
-    ids = part_ids[v, u]
-    order = np.argsort(ids, kind="stable")
-    ids, v, u = ids[order], v[order], u[order]
-    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
-    y0, y1 = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
-    x0, x1 = np.minimum.reduceat(u, starts), np.maximum.reduceat(u, starts)
-    return {int(ids[s]): (int(a), int(b) + 1, int(c), int(d) + 1) for s, a, b, c, d in zip(starts, y0, y1, x0, x1)}
+def _writer(fmt: str):
+    if fmt == "files":
+        from orchardgen.dataset.export_files import write_files as w
+    elif fmt == "hf":
+        from orchardgen.dataset.export_hf import write_hf as w
+    elif fmt == "webdataset":
+        from orchardgen.dataset.export_wds import write_webdataset as w
+    else:
+        from orchardgen.dataset.export_coco import write_coco as w
+    return w
 
 
-def frame_annotations(part_ids: np.ndarray, parts: list[dict], image_id: int, first_id: int) -> list[dict]:
-    """The COCO annotations of one frame (one per part with pixels), ids from ``first_id``."""
-    from pycocotools import mask as mask_utils
-
-    H, W = part_ids.shape
-    boxes = _boxes(part_ids)
-    canvas = np.zeros((H, W), dtype=np.uint8, order="F")
-    out = []
-    for p in parts:
-        box = boxes.get(int(p["id"]))
-        if box is None:
-            continue
-        y0, y1, x0, x1 = box
-        canvas[y0:y1, x0:x1] = part_ids[y0:y1, x0:x1] == p["id"]
-        rle = mask_utils.encode(canvas)
-        canvas[y0:y1, x0:x1] = 0
-        area = int(mask_utils.area(rle))
-        uv = p.get("cut_point_px")
-        inside = uv is not None and -0.5 <= uv[0] < W - 0.5 and -0.5 <= uv[1] < H - 0.5
-        kp = [float(uv[0]), float(uv[1]), 2 if p.get("cut_visible") else 1] if inside else [0.0, 0.0, 0]
-        out.append({
-            "id": first_id + len(out), "image_id": image_id, "category_id": CATEGORY_OF_KIND[p["kind"]],
-            "segmentation": {"size": [H, W], "counts": rle["counts"].decode("ascii")},
-            "area": area, "bbox": [float(x) for x in mask_utils.toBbox(rle)], "iscrowd": 0,
-            "keypoints": kp, "num_keypoints": int(kp[2] > 0),
-            "part": p["part"], "part_id": int(p["id"]), "base_diameter": p.get("base_diameter"),
-            "length": p.get("length"), "cut_point_depth": p.get("cut_point_depth"),
-            "cut_point_world": p.get("cut_point_world"),
-        })
-    return out
+def hf_split(name: str) -> str:
+    """The Hugging Face name of an orchardgen split (``val`` → ``validation``)."""
+    return HF_SPLITS.get(name, name)
 
 
-def export_coco(data_dir, out, split=None, tree=None, camera_set=None) -> dict:
-    """COCO instance segmentation of the matching frames; returns counts (images, annotations, skipped)."""
-    from orchardgen import dataset
-
-    import importlib.util
-
-    if importlib.util.find_spec("pycocotools") is None:
-        raise InputError("--format coco: needs pycocotools (pip install pycocotools)")
-    ds = dataset.open(data_dir)
-    outp = Path(out)
-    images, annotations, skipped = [], [], 0
-    cols = ["frame_id", "tree_id", "split", "camera_set", "width", "height", "rgb", "part_ids", "parts"]
-    for entry in ds.select(split=split, tree=tree, camera_set=camera_set):
-        for f in ds.rows(entry, columns=cols):
-            if f.get("part_ids") is None or f.get("parts") is None:
-                skipped += 1
-                continue
-            image_id = len(images) + 1
-            img = ids.join(outp / "images", "frame", f["frame_id"], ".png", where=f"{entry['path']}: frame_id")
-            name = f"images/{img.name}"
-            atomic.write_bytes(img, frames.encode_png(f["rgb"]))
-            images.append({"id": image_id, "file_name": name, "width": int(f["width"]), "height": int(f["height"]),
-                           "frame_id": f["frame_id"], "tree_id": f["tree_id"], "split": f["split"],
-                           "camera_set": f["camera_set"]})
-            annotations += frame_annotations(f["part_ids"], f["parts"], image_id, len(annotations) + 1)
-    if not images:
-        raise InputError(f"{data_dir}: no frames with pruning ground truth to export"
-                         f"{f' ({skipped} frames without it)' if skipped else ''}")
-    doc = {
-        "info": {"description": f"orchardgen dataset {ds.manifest.get('name')}: tree parts",
-                 "version": ds.manifest.get("schema"), "keypoints": "cut_point: where the part leaves its parent"},
-        "licenses": [],
-        "images": images,
-        "annotations": annotations,
-        "categories": [{**c, "supercategory": "tree", "keypoints": ["cut_point"], "skeleton": []}
-                       for c in CATEGORIES],
-    }
-    atomic.write_text(outp / "annotations.json", json.dumps(doc) + "\n")
-    return {"images": len(images), "annotations": len(annotations), "skipped": skipped,
-            "path": str(outp / "annotations.json")}
+def put(path: Path, data: bytes) -> None:
+    """Write one file of an export into its staging folder, synced (the folder is renamed into place once every
+    file is written: :func:`export`)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
