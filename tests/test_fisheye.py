@@ -1,5 +1,6 @@
 """Fisheye cameras: Cycles' projection reproduced exactly, range depth, OpenCV conversion."""
 
+import json
 import math
 
 import cv2
@@ -167,7 +168,8 @@ fractions = {{train = 0.5, val = 0.5}}
     assert np.array_equal(h["depth"], f["depth"])
     res = run_process("dataset", "export", out, "--out", tmp_path / "exp")
     assert res.returncode == 0
-    assert frames.read(tmp_path / "exp", frames.list_ids(tmp_path / "exp")[0])["meta"]["depth_kind"] == "range"
+    index = json.loads((tmp_path / "exp" / "index.json").read_text())
+    assert {f["depth_kind"] for f in index["frames"]} == {"range"}
     res = run_process("dataset", "preview", out, "--out", tmp_path / "pv")
     assert res.returncode == 0 and (tmp_path / "pv" / "index.html").is_file()
     res = run_process("dataset", "rectify", out, "--out", tmp_path / "rect", "--fov-deg", "100")

@@ -245,7 +245,7 @@ def test_schema_2_shards_still_read(tmp_path):
     f = next(dataset.open(d).frames())
     assert "depth" in f and "part_ids" not in f and "parts" not in f
     with pytest.raises(InputError, match="no frames with pruning ground truth"):
-        export.export_coco(d, tmp_path / "coco")
+        export.export(d, tmp_path / "coco", "coco")
 
 
 def test_coco_export_round_trips_through_pycocotools(pruning_render, pruning_dataset, tmp_path, cli):
