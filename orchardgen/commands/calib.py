@@ -175,14 +175,21 @@ def predictions_group() -> None:
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--from", "from_dir", required=True, help="Folder with one prediction file per frame.")
 @click.option("--pattern", default="{frame_id}.npy", show_default=True,
-              help="File name per frame; fields {frame_id} {tree_id} {split} {material} {camera_set} {shot} {view}.")
+              help="File name per frame (.npy .npz .tif .tiff .png .exr); fields {frame_id} {tree_id} {split}"
+                   " {material} {camera_set} {shot} {view}.")
 @click.option("--kind", type=click.Choice(["metric", "relative", "disparity"]), default="metric", show_default=True)
-@click.option("--scale", type=FiniteFloat(nonzero=True), help="Multiply values by this (required for 16-bit PNG, e.g. 0.001 for mm).")
-def import_cmd(data, name, from_dir, pattern, kind, scale) -> None:
-    """Import .npy, EXR or 16-bit PNG predictions; missing and extra frames are reported."""
-    from orchardgen.depth.predictions import import_dir
+@click.option("--scale", type=FiniteFloat(nonzero=True),
+              help="Multiply values by this (required for 16-bit PNG, e.g. 0.001 for millimetres).")
+@click.option("--key", help="The array of an .npz file (default: its only array, or 'depth') or the channel of an EXR.")
+@click.option("--focal-divisor", type=FiniteFloat(nonzero=True),
+              help="Multiply each map by fx / D (fx: the frame's focal length in pixels at the map's width);"
+                   " 300 for DA3 Metric's output.")
+def import_cmd(data, name, from_dir, pattern, kind, scale, key, focal_divisor) -> None:
+    """Import depth maps from other models (.npy, .npz, float TIFF, 16-bit PNG, EXR); missing and extra frames are
+    reported."""
+    from orchardgen.depth.importers import import_dir
 
-    doc = import_dir(data, name, from_dir, pattern, kind, scale)
+    doc = import_dir(data, name, from_dir, pattern, kind, scale, key=key, focal_divisor=focal_divisor)
     click.echo(f"imported {doc['frames']} frames as {name} ({kind}); {len(doc['missing'])} dataset frames without a"
                f" file, {len(doc['extra'])} files without a dataset frame")
 
