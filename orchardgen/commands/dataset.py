@@ -328,3 +328,23 @@ def rectify_cmd(data, out, fov_deg, width, height, split) -> None:
 
     n = rectify_dataset(data, out, fov_deg, width, height, split)
     click.echo(f"wrote {n} rectified frames to {out}")
+
+
+@group.command("view")
+@click.argument("data")
+@click.option("--out", required=True, help="The Rerun recording to write (OUT.rrd).")
+@click.option("--split", help="Only this split (validation = val).")
+@click.option("--tree")
+@click.option("--camera-set")
+@click.option("--max-frames", type=click.IntRange(min=1), help="At most this many frames.")
+@click.option("--pred", help="A prediction set to show beside the ground-truth depth.")
+@click.option("--spawn", is_flag=True, help="Open the recording in the Rerun viewer where one is installed.")
+def view_cmd(data, out, split, tree, camera_set, max_frames, pred, spawn) -> None:
+    """A Rerun recording of the frames: RGB, depth, labels, the camera (pinhole and pose) and the tree's cylinders in
+    3-D, optionally a prediction set beside the depth; `rerun OUT.rrd` opens it."""
+    from orchardgen.dataset.view import write_recording
+
+    res = write_recording(data, out, split=split, tree=tree, camera_set=camera_set, max_frames=max_frames, pred=pred,
+                          spawn=spawn)
+    click.echo(f"wrote {res['frames']} frames of {res['trees']} trees to {res['path']}"
+               + (" (viewer started)" if res["spawned"] else f"; open it with `rerun {res['path']}`"))
