@@ -80,8 +80,7 @@ def contact_sheet(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, part_i
     H, W = depth.shape
     dcol, lo, hi = depth_colour(depth)
     bar = _scale_bar(H, max(48, W // 8), lo, hi)
-    lab = LABEL_COLOURS[labels]
-    over = np.where((labels > 0)[:, :, None], (0.35 * rgb + 0.65 * lab).astype(np.uint8), rgb // 2)
+    over = labels_overlay(rgb, labels)
     sep = np.full((H, 4, 3), 255, np.uint8)
     panels = [rgb, sep, dcol, bar, sep, over]
     if part_ids is not None:
@@ -166,3 +165,27 @@ def write_sensor_sheet(path, rgb, depth, sensor, error: bool = True) -> dict:
     img, info = sensor_sheet(rgb, depth, sensor, error)
     atomic.write_bytes(path, encode_png(img))
     return info
+
+
+def labels_overlay(rgb: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Class colours (:data:`LABEL_COLOURS`) blended over the RGB where there is a class, the RGB dimmed elsewhere."""
+    lab = LABEL_COLOURS[labels]
+    return np.where((labels > 0)[:, :, None], (0.35 * rgb + 0.65 * lab).astype(np.uint8), rgb // 2)
+
+
+def depth_ticks(lo: float, hi: float, n: int = 6) -> list[tuple[float, float]]:
+    """(value in metres, position 0..1 along a :func:`depth_colour` ramp from near to far) of ``n`` log-spaced ticks,
+    rounded to 2 significant digits."""
+    out = []
+    for v in np.geomspace(lo, hi, n):
+        r = float(f"{v:.2g}")
+        if lo <= r <= hi:
+            out.append((r, float((np.log(r) - np.log(lo)) / (np.log(hi) - np.log(lo)))))
+    return out
+
+
+def depth_ramp(lo: float, hi: float, width: int = 512, height: int = 18) -> np.ndarray:
+    """A horizontal colour ramp of :func:`depth_colour` from ``lo`` (left, near) to ``hi`` (right, far), log spaced."""
+    row = np.geomspace(lo, hi, width).astype(np.float32)[None, :].repeat(height, axis=0)
+    img, _, _ = depth_colour(row, lo, hi)
+    return img

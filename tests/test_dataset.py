@@ -229,17 +229,21 @@ def test_plan_refuses_a_different_recipe_in_the_same_directory(ref, tmp_path):
 def test_export_and_preview(ref, tmp_path):
     from orchardgen import frames
 
+    import cv2
+
     res = run_process("dataset", "export", ref, "--out", tmp_path / "exp", "--split", "val")
     assert res.returncode == 0 and "exported 4 frames" in res.stdout
-    ids = frames.list_ids(tmp_path / "exp")
-    assert len(ids) == 4
-    f = frames.read(tmp_path / "exp", ids[0])
-    g = dataset.open(ref).get(ids[0])
-    assert np.array_equal(f["depth"], g["depth"]) and np.array_equal(f["rgb"], g["rgb"])
+    index = json.loads((tmp_path / "exp" / "index.json").read_text())["frames"]
+    assert len(index) == 4
+    g = dataset.open(ref).get(index[0]["frame_id"])
+    depth = cv2.imread(str(tmp_path / "exp" / index[0]["files"]["depth"]), cv2.IMREAD_UNCHANGED)
+    rgb = frames.decode_png((tmp_path / "exp" / index[0]["files"]["rgb"]).read_bytes(), rgb=True)
+    assert np.array_equal(depth, g["depth"]) and np.array_equal(rgb, g["rgb"])
     res = run_process("dataset", "preview", ref, "--out", tmp_path / "pv", "--per-shard", "1")
     assert res.returncode == 0
     page = (tmp_path / "pv" / "index.html").read_text()
-    assert page.count("<img") == 6 and len(list((tmp_path / "pv").glob("*.png"))) == 6
+    # 6 frames x 4 panels (RGB, depth, labels, parts) and the page's depth scale
+    assert page.count("<img") == 25 and len(list((tmp_path / "pv").glob("*.png"))) == 25
 
 
 def test_submit_local_executor_and_sbatch(ref, tmp_path):

@@ -347,6 +347,8 @@ def test_previews_show_part_instances_and_cut_points(pruning_render, pruning_dat
     ring = panel[max(v - 8, 0):v + 9, max(u - 8, 0):u + 9]
     assert (ring == 255).all(axis=2).any()  # the white ring of a visible cut point
     assert write_gallery(pruning_dataset, tmp_path / "gallery", per_shard=1) == 2
-    png = sorted((tmp_path / "gallery").glob("*.close.*.png"))[0]
+    from orchardgen.dataset.gallery import PANEL_WIDTH
+
+    png = sorted((tmp_path / "gallery").glob("*.close.*.parts.png"))[0]  # the parts panel is there
     shown = frames.decode_png(png.read_bytes(), rgb=True)
-    assert shown.shape[1] == plain.shape[1] + 4 + W  # the parts panel is there
+    assert shown.shape[1] == min(W, PANEL_WIDTH)

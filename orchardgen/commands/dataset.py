@@ -275,15 +275,16 @@ def info_cmd(data, as_json) -> None:
 
 @group.command("preview")
 @click.argument("data")
-@click.option("--out", required=True, help="Directory for contact sheets and index.html.")
+@click.option("--out", required=True, help="Directory for the panels and index.html.")
 @click.option("--per-shard", type=click.IntRange(min=1), default=2, show_default=True,
               help="Frames per shard to show.")
 def preview_cmd(data, out, per_shard) -> None:
-    """Contact sheets (RGB | depth | labels) and an index.html gallery."""
+    """A gallery page (index.html): RGB | depth on one colour scale | labels | tree parts, by split, tree and camera
+    set."""
     from orchardgen.dataset.gallery import write_gallery
 
     n = write_gallery(data, out, per_shard)
-    click.echo(f"wrote {n} contact sheets and {Path(out) / 'index.html'}")
+    click.echo(f"wrote previews of {n} frames: {Path(out) / 'index.html'}")
 
 
 @group.command("export")
