@@ -54,6 +54,7 @@ def export(data_dir, out, fmt: str, split=None, tree=None, camera_set=None, **op
         raise InputError(f"--out: {out}: cannot write there ({exc.strerror or exc})") from None
     try:
         summary = _writer(fmt)(ds, frames, stage, **options)
+        sync_tree(stage)
         if out.exists():
             out.rmdir()
         os.rename(stage, out)
@@ -81,10 +82,32 @@ def hf_split(name: str) -> str:
 
 
 def put(path: Path, data: bytes) -> None:
-    """Write one file of an export into its staging folder, synced (the folder is renamed into place once every
-    file is written: :func:`export`)."""
+    """Write one file of an export into its staging folder (synced with the whole folder by :func:`sync_tree`
+    before the folder is renamed into place)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+
+
+def sync_tree(root: Path) -> None:
+    """Make every file under ``root`` durable: one ``syncfs`` of its file system (a file-by-file fsync costs
+    ≈16 ms a file here, most of a small frame's export), else an fsync of each file and folder."""
+    import ctypes
+    import ctypes.util
+
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if getattr(libc, "syncfs", None) is not None and libc.syncfs(fd) == 0:
+            return
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    for folder, _, files in os.walk(root):
+        for name in files + ["."]:
+            f = os.open(os.path.join(folder, name), os.O_RDONLY)
+            try:
+                os.fsync(f)
+            finally:
+                os.close(f)

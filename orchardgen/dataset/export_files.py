@@ -38,11 +38,12 @@ PNG16_SCALE = 0.001
 
 
 def tiff_bytes(a: np.ndarray) -> bytes:
-    """A single-channel TIFF (deflate, no predictor: libtiff, PIL and tifffile all read it)."""
+    """A single-channel TIFF (deflate level 1, no predictor: libtiff, PIL and tifffile all read it)."""
     import tifffile
 
     buf = io.BytesIO()
-    tifffile.imwrite(buf, np.ascontiguousarray(a), compression="zlib", photometric="minisblack")
+    tifffile.imwrite(buf, np.ascontiguousarray(a), compression="zlib", compressionargs={"level": 1},
+                     photometric="minisblack")  # level 1: 3x faster than the default 6
     return buf.getvalue()
 
 

@@ -164,11 +164,7 @@ class _SplitWriter:
         names = []
         for i, p in enumerate(self.files):
             final = p.with_name(f"{self.split}-{i:05d}-of-{len(self.files):05d}.parquet")
-            with open(p, "rb+") as fh:
-                import os
-
-                os.fsync(fh.fileno())
-            p.rename(final)
+            p.rename(final)  # (synced with the whole export before it is renamed into place)
             names.append(final.name)
         return names
 

@@ -82,12 +82,7 @@ def write_webdataset(ds, frames, out: Path, shard_frames: int = SHARD_FRAMES) ->
             w.close()
     index = {}
     for split in writers:
-        tars = sorted(p.name for p in (out / split).glob(f"{split}-*.tar"))
-        for t in tars:  # ShardWriter closes its files without syncing them
-            with open(out / split / t, "rb+") as fh:
-                import os
-
-                os.fsync(fh.fileno())
+        tars = sorted(p.name for p in (out / split).glob(f"{split}-*.tar"))  # synced with the whole export
         index[split] = {"frames": counts[split], "shards": [f"{split}/{t}" for t in tars],
                         "pattern": f"{split}/{split}-{{000000..{len(tars) - 1:06d}}}.tar"}
     put(out / "shards.json", (json.dumps({"schema": "orchardgen.export.webdataset/1",
