@@ -89,3 +89,24 @@ def test_bad_output_and_selection_are_one_line(ref, tmp_path, cli):
     res = cli("dataset", "view", ref, "--out", tmp_path / "x.rrd", "--tree", "no_such_tree")
     assert res.exit_code == 2 and "no frames match" in res.output
     assert list(tmp_path.iterdir()) == []
+
+
+def test_spawn_starts_the_viewer_on_the_file_or_says_there_is_none(ref, tmp_path, cli, monkeypatch):
+    import subprocess
+
+    from orchardgen.dataset import view
+
+    started = []
+
+    class FakePopen:  # the viewer needs a display: record what would be started
+        def __init__(self, args, **kw):
+            started.append(args)
+
+    monkeypatch.setattr(subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(view.shutil, "which", lambda name: "/opt/rerun/bin/rerun" if name == "rerun" else None)
+    out = tmp_path / "a.rrd"
+    res = cli("dataset", "view", ref, "--out", out, "--max-frames", "1", "--spawn")
+    assert res.exit_code == 0 and "viewer started" in res.output and started == [["/opt/rerun/bin/rerun", str(out)]]
+    monkeypatch.setattr(view.shutil, "which", lambda name: None)
+    res = cli("dataset", "view", ref, "--out", tmp_path / "b.rrd", "--max-frames", "1", "--spawn")
+    assert res.exit_code == 0 and "no Rerun viewer" in res.output and (tmp_path / "b.rrd").is_file()
