@@ -359,10 +359,13 @@ class Frames:
 
     def frame_ids(self) -> list[str]:
         """The frame ids, in order (reads only the id column)."""
+        by_entry: dict[int, list[int]] = {}
+        for k, j in self._index():
+            by_entry.setdefault(k, []).append(j)
         out = []
-        for k, e in enumerate(self.entries):
-            ids_ = self.ds._table(e, ["frame_id"]).column("frame_id").to_pylist()
-            out += [ids_[j] for kk, j in self._index() if kk == k]
+        for k, rows in by_entry.items():
+            ids_ = self.ds._table(self.entries[k], ["frame_id"]).column("frame_id").to_pylist()
+            out += [ids_[j] for j in rows]
         return out
 
     def __repr__(self) -> str:
