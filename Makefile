@@ -66,7 +66,7 @@ test: setup lint
 $(VENV42)/.installed: pyproject.toml
 	@test -x $(VENV42)/bin/python || $(PYTHON) -m venv $(VENV42)
 	$(VENV42)/bin/python -m pip install --quiet --upgrade pip==24.3.1
-	$(VENV42)/bin/python -m pip install --quiet -e '.[test]' bpy==$(BPY42)
+	$(VENV42)/bin/python -m pip install --quiet -e '.[test,pinned]' bpy==$(BPY42)
 	@touch $@
 
 test-blender42: $(VENV42)/.installed

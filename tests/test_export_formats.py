@@ -199,6 +199,8 @@ def test_refusals_are_one_line_and_leave_nothing(ref, tmp_path, cli, monkeypatch
     assert sorted(p.name for p in taken.iterdir()) == ["x"]
     res = cli("dataset", "export", ref, "--out", tmp_path / "n", "--depth-format", "jpg")
     assert res.exit_code == 2 and "--depth-format" in res.output and not (tmp_path / "n").exists()
+    res = cli("dataset", "export", ref, "--out", tmp_path / "n", "--format", "hf", "--depth-format", "png16")
+    assert res.exit_code == 2 and "--depth-format: only for --format files" in res.output
     calls = []
 
     def failing(depth, fmt, frame_id, _real=export_files.depth_file):

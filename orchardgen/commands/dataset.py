@@ -298,13 +298,16 @@ def preview_cmd(data, out, per_shard) -> None:
               help="files: split folders of PNG/TIFF files and index.json; hf: Parquet with Hugging Face features and"
                    " a dataset card (datasets.load_dataset(OUT)); webdataset: tar shards per split; coco: COCO"
                    " instance segmentation of the tree parts (RLE masks, cut points as keypoints).")
-@click.option("--depth-format", type=click.Choice(["tiff", "png16", "exr"]), default="tiff", show_default=True,
-              help="--format files: depth as float32 TIFF (metres), 16-bit PNG (millimetres) or EXR (channel Y).")
+@click.option("--depth-format", type=click.Choice(["tiff", "png16", "exr"]),
+              help="--format files: depth as float32 TIFF (metres; the default), 16-bit PNG (millimetres) or EXR"
+                   " (channel Y).")
 def export_cmd(data, out, split, tree, camera_set, fmt, depth_format) -> None:
     """Export frames for other tools: per-frame files, Hugging Face Parquet, WebDataset tars or COCO."""
     from orchardgen.dataset import export
 
-    opts = {"depth_format": depth_format} if fmt == "files" else {}
+    if depth_format is not None and fmt != "files":
+        raise InputError(f"--depth-format: only for --format files, not {fmt}")
+    opts = {"depth_format": depth_format or "tiff"} if fmt == "files" else {}
     res = export.export(data, out, fmt, split=split, tree=tree, camera_set=camera_set, **opts)
     extra = ""
     if fmt == "coco":
