@@ -1,4 +1,4 @@
-"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export."""
+"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export, view."""
 
 from __future__ import annotations
 
@@ -275,37 +275,47 @@ def info_cmd(data, as_json) -> None:
 
 @group.command("preview")
 @click.argument("data")
-@click.option("--out", required=True, help="Directory for contact sheets and index.html.")
+@click.option("--out", required=True, help="Directory for the panels and index.html.")
 @click.option("--per-shard", type=click.IntRange(min=1), default=2, show_default=True,
               help="Frames per shard to show.")
 def preview_cmd(data, out, per_shard) -> None:
-    """Contact sheets (RGB | depth | labels) and an index.html gallery."""
+    """A gallery page (index.html): RGB | depth on one colour scale | labels | tree parts, by split, tree and camera
+    set."""
     from orchardgen.dataset.gallery import write_gallery
 
     n = write_gallery(data, out, per_shard)
-    click.echo(f"wrote {n} contact sheets and {Path(out) / 'index.html'}")
+    click.echo(f"wrote previews of {n} frames: {Path(out) / 'index.html'}")
 
 
 @group.command("export")
 @click.argument("data")
-@click.option("--out", required=True, help="Directory for per-frame files (or images/ and annotations.json).")
-@click.option("--split")
+@click.option("--out", required=True, help="New (or empty) folder for the export; written beside it, then renamed.")
+@click.option("--split", help="Only this split (validation = val).")
 @click.option("--tree")
 @click.option("--camera-set")
-@click.option("--format", "fmt", type=click.Choice(["files", "coco"]), default="files", show_default=True,
-              help="files: per-frame files; coco: COCO instance segmentation of the tree parts (RLE masks,"
-                   " cut points as keypoints).")
-def export_cmd(data, out, split, tree, camera_set, fmt) -> None:
-    """Per-frame files (RGB PNG, depth EXR, labels PNG, parts EXR, JSON) for tools that want files, or COCO."""
+@click.option("--format", "fmt", type=click.Choice(["files", "hf", "webdataset", "coco"]), default="files",
+              show_default=True,
+              help="files: split folders of PNG/TIFF files and index.json; hf: Parquet with Hugging Face features and"
+                   " a dataset card (datasets.load_dataset(OUT)); webdataset: tar shards per split; coco: COCO"
+                   " instance segmentation of the tree parts (RLE masks, cut points as keypoints).")
+@click.option("--depth-format", type=click.Choice(["tiff", "png16", "exr"]),
+              help="--format files: depth as float32 TIFF (metres; the default), 16-bit PNG (millimetres) or EXR"
+                   " (channel Y).")
+def export_cmd(data, out, split, tree, camera_set, fmt, depth_format) -> None:
+    """Export frames for other tools: per-frame files, Hugging Face Parquet, WebDataset tars or COCO."""
     from orchardgen.dataset import export
 
+    if depth_format is not None and fmt != "files":
+        raise InputError(f"--depth-format: only for --format files, not {fmt}")
+    opts = {"depth_format": depth_format or "tiff"} if fmt == "files" else {}
+    res = export.export(data, out, fmt, split=split, tree=tree, camera_set=camera_set, **opts)
+    extra = ""
     if fmt == "coco":
-        res = export.export_coco(data, out, split=split, tree=tree, camera_set=camera_set)
-        click.echo(f"exported {res['images']} images, {res['annotations']} part annotations to {res['path']}"
-                   + (f" ({res['skipped']} frames without pruning ground truth left out)" if res["skipped"] else ""))
-        return
-    n = export.export_files(data, out, split=split, tree=tree, camera_set=camera_set)
-    click.echo(f"exported {n} frames to {out}")
+        extra = (f", {res['annotations']} part annotations (at most {res['max_annotations_per_image']} per image)"
+                 + (f"; {res['skipped']} frames without pruning ground truth left out" if res["skipped"] else ""))
+    elif "splits" in res:
+        extra = " (" + ", ".join(f"{k} {v}" for k, v in res["splits"].items()) + ")"
+    click.echo(f"exported {res['frames']} frames as {fmt} to {res['path']}{extra}")
 
 
 @group.command("rectify")
@@ -322,3 +332,23 @@ def rectify_cmd(data, out, fov_deg, width, height, split) -> None:
 
     n = rectify_dataset(data, out, fov_deg, width, height, split)
     click.echo(f"wrote {n} rectified frames to {out}")
+
+
+@group.command("view")
+@click.argument("data")
+@click.option("--out", required=True, help="The Rerun recording to write (OUT.rrd).")
+@click.option("--split", help="Only this split (validation = val).")
+@click.option("--tree")
+@click.option("--camera-set")
+@click.option("--max-frames", type=click.IntRange(min=1), help="At most this many frames.")
+@click.option("--pred", help="A prediction set to show beside the ground-truth depth.")
+@click.option("--spawn", is_flag=True, help="Open the recording in the Rerun viewer where one is installed.")
+def view_cmd(data, out, split, tree, camera_set, max_frames, pred, spawn) -> None:
+    """A Rerun recording of the frames: RGB, depth, labels, the camera (pinhole and pose) and the tree's cylinders in
+    3-D, optionally a prediction set beside the depth; `rerun OUT.rrd` opens it."""
+    from orchardgen.dataset.view import write_recording
+
+    res = write_recording(data, out, split=split, tree=tree, camera_set=camera_set, max_frames=max_frames, pred=pred,
+                          spawn=spawn)
+    click.echo(f"wrote {res['frames']} frames of {res['trees']} trees to {res['path']}"
+               + (" (viewer started)" if res["spawned"] else f"; open it with `rerun {res['path']}`"))
