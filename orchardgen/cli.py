@@ -15,12 +15,13 @@ import click
 
 from orchardgen import __version__
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_INPUT
 
 
 class _InputFailure(click.ClickException):
     """An :class:`InputError` surfaced by the CLI: one line on stderr, exit status 2."""
 
-    exit_code = 2
+    exit_code = EXIT_INPUT
 
     def show(self, file=None) -> None:
         click.echo(f"orchardgen: error: {self.message}", err=True)

@@ -9,11 +9,13 @@ Every problem with something a user handed us (a file, a config value, a path) i
 import os
 import re
 
+from orchardgen.vocab import EXIT_INPUT
+
 
 class InputError(ValueError):
     """Bad user input: a malformed file, a wrong config value, a missing path."""
 
-    exit_code = 2
+    exit_code = EXIT_INPUT
 
     def __init__(self, message: str):
         # Keep messages on one line whatever the caller passed in.

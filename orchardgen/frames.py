@@ -6,16 +6,16 @@ presence means the frame is complete):
 * ``<frame_id>.rgb.png``    8-bit sRGB RGB
 * ``<frame_id>.depth.exr``  single channel ``Z``, float32 metres, 0.0 = no surface: planar z (pinhole) or
   range along the ray (fisheye), as the metadata's ``depth_kind`` says
-* ``<frame_id>.labels.png`` single-channel uint8 class ids (:data:`LABELS`)
+* ``<frame_id>.labels.png`` single-channel uint8 class ids (:data:`orchardgen.vocab.LABELS`)
 * ``<frame_id>.json``       metadata: ids, K, cam2world, tree_to_world, box, camera model and lens
   (``camera_params``), seeds, versions, timings, and ``parts`` (the pruning parts table,
   :mod:`orchardgen.trees.parts`)
 
 and, where the scene has the tree, its pruning ground truth (:func:`instances_path`, written before the JSON):
 
-* ``<frame_id>.parts.exr``  channels ``part_id`` and ``cylinder_id`` (uint32: the part id of the ``parts``
-  table and 1 + the cylinder's row in the tree file, 0 where no tree part is seen) and ``radius``
-  (float32 metres of the cylinder surface the pixel shows, 0 elsewhere)
+* ``<frame_id>.parts.exr``  one channel per map of :data:`orchardgen.vocab.PIXEL_MAPS` (``part_id``,
+  ``cylinder_id``: uint32, the part id of the ``parts`` table and 1 + the cylinder's row in the tree file, 0
+  where no tree part is seen; ``radius``: float32 metres of the cylinder surface the pixel shows, 0 elsewhere)
 
 Shards pack these files into one row per frame: :mod:`orchardgen.dataset.columns`.
 """
@@ -30,11 +30,8 @@ import numpy as np
 
 from orchardgen import atomic
 from orchardgen.errors import InputError
+from orchardgen.vocab import LABELS, MASKS, PIXEL_MAPS
 
-#: Class ids of the label images. Part of the data format.
-LABELS = {"none": 0, "trunk": 1, "branch": 2, "spur": 3, "box": 4, "ground": 5, "trellis": 6, "other_trees": 7}
-#: Masks by name, as sets of label ids ("tree" = trunk ∪ branch ∪ spur).
-MASKS = {"trunk": (1,), "branch": (2,), "spur": (3,), "box": (4,), "tree": (1, 2, 3)}
 CONVENTIONS = {
     "depth": "planar z along the optical axis, float32 metres, 0.0 where no surface was hit",
     "pose": "cam2world 4x4, OpenCV camera frame (x right, y down, z forward)",
@@ -45,7 +42,7 @@ CONVENTIONS = {
 
 
 def mask(labels: np.ndarray, name: str) -> np.ndarray:
-    """Boolean mask of a named class set (trunk, branch, spur, box, tree)."""
+    """Boolean mask of a named class set (:data:`orchardgen.vocab.MASKS`)."""
     if name not in MASKS:
         raise InputError(f"--mask: must be one of {', '.join(MASKS)}, got {name!r}")
     return np.isin(labels, MASKS[name])
@@ -165,38 +162,32 @@ def read_depth_exr(path) -> np.ndarray:
         return np.array(ch[key].pixels, dtype=np.float32)
 
 
-#: Per-pixel pruning ground truth: decoded name → EXR channel of ``<frame_id>.parts.exr``.
-INSTANCE_CHANNELS = {"part_ids": "part_id", "cylinder_ids": "cylinder_id", "radius": "radius"}
-
-
 def instances_path(directory, frame_id: str) -> Path:
     return Path(directory) / f"{frame_id}.parts.exr"
 
 
 def write_instances_exr(path, instances: dict) -> None:
-    """``part_ids`` and ``cylinder_ids`` (H, W) non-negative integers and ``radius`` (H, W) metres → one EXR
-    (uint32, uint32, float32 channels; RLE: the maps are piecewise constant)."""
+    """The per-pixel maps of :data:`orchardgen.vocab.PIXEL_MAPS` ((H, W) arrays by name) → one EXR, a channel
+    of each map's ``exr_dtype`` (RLE: the maps are piecewise constant)."""
     import OpenEXR
 
     header = {"compression": OpenEXR.RLE_COMPRESSION, "type": OpenEXR.scanlineimage}
-    chans = {ch: np.ascontiguousarray(instances[k], dtype=np.float32 if k == "radius" else np.uint32)
-             for k, ch in INSTANCE_CHANNELS.items()}
+    chans = {m.channel: np.ascontiguousarray(instances[m.name], dtype=m.exr_dtype) for m in PIXEL_MAPS}
     with atomic.atomic_path(path) as tmp:
         with OpenEXR.File(header, chans) as f:
             f.write(str(tmp))
 
 
 def read_instances_exr(path) -> dict:
-    """``part_ids``, ``cylinder_ids`` (int32) and ``radius`` (float32) from a ``.parts.exr``."""
+    """The per-pixel maps of :data:`orchardgen.vocab.PIXEL_MAPS` (each of its ``dtype``) from a ``.parts.exr``."""
     import OpenEXR
 
     with OpenEXR.File(str(path), separate_channels=True) as f:
         ch = f.channels()
-        missing = [c for c in INSTANCE_CHANNELS.values() if c not in ch]
+        missing = [m.channel for m in PIXEL_MAPS if m.channel not in ch]
         if missing:
             raise InputError(f"{path}: channel {missing[0]!r} missing")
-        return {k: np.array(ch[c].pixels, dtype=np.float32 if k == "radius" else np.int32)
-                for k, c in INSTANCE_CHANNELS.items()}
+        return {m.name: np.array(ch[m.channel].pixels, dtype=m.dtype) for m in PIXEL_MAPS}
 
 
 def paths(directory, frame_id: str) -> dict[str, Path]:
@@ -211,7 +202,7 @@ def paths(directory, frame_id: str) -> dict[str, Path]:
 def write(directory, frame_id: str, rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, meta: dict,
           instances: dict | None = None) -> None:
     """Write a frame's files, the JSON last. ``instances``: the per-pixel pruning ground truth
-    (``part_ids``, ``cylinder_ids``, ``radius``) for ``<frame_id>.parts.exr``; without it an old one is removed."""
+    (:data:`orchardgen.vocab.PIXEL_MAPS` by name) for ``<frame_id>.parts.exr``; without it an old one is removed."""
     p = paths(directory, frame_id)
     atomic.write_bytes(p["rgb"], encode_png(rgb))
     write_depth_exr(p["depth"], depth)
@@ -225,7 +216,7 @@ def write(directory, frame_id: str, rgb: np.ndarray, depth: np.ndarray, labels: 
 
 def read(directory, frame_id: str) -> dict:
     """A frame as arrays: rgb (H, W, 3) uint8, depth (H, W) float32, labels (H, W) uint8, meta, K, cam2world;
-    with its pruning ground truth, also part_ids, cylinder_ids (H, W) int32, radius (H, W) float32 and parts."""
+    with its pruning ground truth, also the per-pixel maps (:data:`orchardgen.vocab.PIXEL_MAPS`) and parts."""
     p = paths(directory, frame_id)
     meta = json.loads(p["meta"].read_text())
     extra = {}

@@ -4,7 +4,7 @@ The output camera has the fisheye's pose and a centred pinhole K with the chosen
 view. Every output pixel's ray is projected into the fisheye image (:func:`rectify_view`):
 
 * RGB is sampled bilinearly;
-* labels, and the pruning ground truth ``part_ids``, ``cylinder_ids`` and ``radius``, by nearest neighbour (one
+* labels, and the pruning ground truth (:data:`orchardgen.vocab.PIXEL_MAPS`), by nearest neighbour (one
   shared pick of the source pixel, so that a pixel's part, cylinder, radius and class come from the same
   fisheye pixel and a part's kind is still its pixel's class; a radius is never interpolated across parts);
 * the range depth bilinearly where the four neighbours are one surface (same label, same part where the frame
@@ -27,8 +27,8 @@ What a rectified frame holds, column by column of :data:`orchardgen.dataset.colu
 * recomputed: ``frame_id`` (``<fisheye frame id>.rect``; the JSON's ``frame_id`` is the new one, the source's is
   in ``rectified_from``), ``width``, ``height``, ``K``, ``camera_model`` (pinhole), ``depth_kind`` (planar),
   ``camera_params`` (the pinhole K and size), ``rgb``, ``depth``, ``labels``, ``part_ids``, ``cylinder_ids``,
-  ``radius``, ``parts``; the fisheye's lens (``lens``, ``camera_params``, and ``opencv_fisheye_fit_worst_px``
-  where there is one) moves into ``rectified_from`` with the field of view used;
+  ``radius``, ``parts``; the fisheye's lens (``camera_params``, and ``opencv_fisheye_fit_worst_px`` where there
+  is one) moves into ``rectified_from`` with the field of view used;
 * omitted on purpose: ``rgb_qoi``, ``rgb_zstd``, ``labels_zstd`` (other encodings of ``rgb`` and ``labels``:
   the per-frame layout writes PNG files, and a shard made from them picks its own codec) and the frame's
   ``timings`` (render timings of the fisheye frame, not of this view; shards leave them out as well).
@@ -43,14 +43,13 @@ import numpy as np
 
 from orchardgen import fisheye
 from orchardgen.errors import InputError
+from orchardgen.vocab import PIXEL_MAP_NAMES
 
 #: Output sizes accepted (checked before anything of that size is allocated: a view takes ~100 bytes a pixel).
 MIN_SIDE, MAX_SIDE = 8, 16384
 MAX_PIXELS = 1 << 25
-#: The per-pixel pruning ground truth a frame may carry, resampled by nearest neighbour.
-INSTANCE_MAPS = ("part_ids", "cylinder_ids", "radius")
-#: Metadata keys that describe the fisheye lens: moved into ``rectified_from``.
-_LENS_KEYS = ("lens", "opencv_fisheye_fit_worst_px")
+#: Metadata keys that describe the fisheye lens (beside ``camera_params``): moved into ``rectified_from``.
+_LENS_KEYS = ("opencv_fisheye_fit_worst_px",)
 
 
 def check_size(width: int, height: int, where: str = "--width/--height") -> None:
@@ -72,7 +71,7 @@ def pinhole_K(width: int, height: int, hfov_deg: float) -> np.ndarray:
 def rectify_view(lens: fisheye.FisheyeLens, rgb, range_depth, labels, K: np.ndarray, width: int, height: int,
                  instances: dict | None = None) -> dict:
     """The pinhole view with intrinsics K of a fisheye frame: ``rgb``, planar ``depth``, ``labels`` and, with
-    ``instances`` (the frame's ``part_ids``, ``cylinder_ids``, ``radius``), those three maps (same dtypes)."""
+    ``instances`` (the frame's per-pixel maps, :data:`orchardgen.vocab.PIXEL_MAPS`), those maps (same dtypes)."""
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     norm = np.linalg.norm(rays, axis=-1)
@@ -112,7 +111,7 @@ def rectify_view(lens: fisheye.FisheyeLens, rgb, range_depth, labels, K: np.ndar
            "depth": np.where(inside & (rng > 0), rng / norm, 0.0).astype(np.float32),
            "labels": nearest(labels).astype(np.uint8)}
     if instances is not None:
-        for k in INSTANCE_MAPS:
+        for k in PIXEL_MAP_NAMES:
             out[k] = nearest(np.asarray(instances[k]))
     return out
 
@@ -169,8 +168,8 @@ def rectify_dataset(data_dir, out_dir, hfov_deg: float = 90.0, width: int | None
         W, H = width or lens.width, height or lens.height
         check_size(W, H, "--width/--height" if width and height else f"frame {f['frame_id']}: the fisheye's size")
         K = pinhole_K(W, H, hfov_deg)
-        has_gt = all(f.get(k) is not None for k in INSTANCE_MAPS)
-        instances = {k: f[k] for k in INSTANCE_MAPS} if has_gt else None
+        has_gt = all(f.get(k) is not None for k in PIXEL_MAP_NAMES)
+        instances = {k: f[k] for k in PIXEL_MAP_NAMES} if has_gt else None
         view = rectify_view(lens, f["rgb"], f["depth"], f["labels"], K, W, H, instances)
         new_id = f["frame_id"] + ".rect"
         meta = dict(f["meta"])
@@ -185,7 +184,7 @@ def rectify_dataset(data_dir, out_dir, hfov_deg: float = 90.0, width: int | None
             pid = view["part_ids"] if has_gt else np.zeros((H, W), np.int32)
             meta["parts"] = rectify_parts(f["parts"], pid, view["depth"], K, f["cam2world"])
         frames.write(out_dir, new_id, view["rgb"], view["depth"], view["labels"], meta,
-                     {k: view[k] for k in INSTANCE_MAPS} if has_gt else None)
+                     {k: view[k] for k in PIXEL_MAP_NAMES} if has_gt else None)
         n += 1
     if n == 0:
         raise InputError(f"{data_dir}: no fisheye frames to rectify")

@@ -31,7 +31,7 @@ def _frame(i: int, tree: str, task: str, view: str, rng, fish: bool = False):
         "shot": i // 2, "view": view, "group_id": f"{task}.g{i // 2:04d}", "width": W, "height": H,
         "K": K.tolist(), "cam2world": c2w.tolist(), "tree_to_world": np.eye(4).tolist(), "box_present": i % 2 == 0,
         "box_to_world": np.eye(4).tolist() if i % 2 == 0 else None, "box_size": [0.07, 0.07, 0.15], "seed": 7,
-        "camera_model": "pinhole", "depth_kind": "planar", "lens": lens.to_dict(), "camera_params": lens.to_dict(),
+        "camera_model": "pinhole", "depth_kind": "planar", "camera_params": lens.to_dict(),
         "timings": {"render_s": 1.0},
     }
     if fish:

@@ -192,6 +192,6 @@ def test_rectified_frames_make_a_valid_shard_with_every_column(rectified, tmp_pa
             assert np.array_equal(np.asarray(f[k], dtype=object), np.asarray(g[k], dtype=object)), k
         assert (g["camera_model"], g["depth_kind"]) == ("pinhole", "planar")
         assert g["camera_params"] == {"K": g["K"].tolist(), "width": 200, "height": 150}
-        assert "lens" not in g["meta"] and g["meta"]["rectified_from"]["lens"]["model"] == "fisheye_equisolid"
+        assert "lens" not in g["meta"] and g["meta"]["rectified_from"]["camera_params"]["model"] == "fisheye_equisolid"
         n += 1
     assert n == 2

@@ -78,13 +78,13 @@ def test_sphere_centroid_matches_projection(sphere_frames):
         r = np.linalg.norm(pts - SPHERE["center"], axis=1)
         assert np.median(np.abs(r - SPHERE["radius"])) < 5e-4
     assert seen == {"portrait", "landscape"}
-    shifts = {tuple(f["meta"]["lens"][k] for k in ("shift_x", "shift_y")) for f in sphere_frames.values()}
+    shifts = {tuple(f["meta"]["camera_params"][k] for k in ("shift_x", "shift_y")) for f in sphere_frames.values()}
     assert len(shifts) == 3  # none, and two different principal-point shifts
 
 
 def test_k_is_derived_from_the_camera(sphere_frames):
     for f in sphere_frames.values():
-        lens = camera.Lens(**f["meta"]["lens"])
+        lens = camera.Lens(**f["meta"]["camera_params"])
         assert np.allclose(f["K"], camera.intrinsics(lens))
         assert camera.is_rigid(f["cam2world"])
         if lens.shift_x == 0 and lens.shift_y == 0:

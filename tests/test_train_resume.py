@@ -110,9 +110,9 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
 
 def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tmp_path):
     from orchardgen.commands.train import EXIT_RESUMABLE
-    from orchardgen.train import checkpoint
+    from orchardgen import vocab
 
-    assert EXIT_RESUMABLE == checkpoint.EXIT_RESUMABLE == 75
+    assert EXIT_RESUMABLE == vocab.EXIT_RESUMABLE == 75
     cfg, base = setup
     run = tmp_path / "termed"
     proc = start(ref, cfg, run)

@@ -32,6 +32,7 @@ from orchardgen.depth.metrics import RMSE
 from orchardgen.lsq import Accumulator
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.vocab import LABELS
 
 PAPER_LAMBDAS = (0.0, 1e-5, 1e-4, 0.005, 0.05, 0.1, 0.25, 1.0, 2.0)
 
@@ -79,7 +80,7 @@ def _box_pixels(f: cdata.FramePair, source: str):
     if f.box_to_world is None:
         return None
     if source == "gt":
-        m = (f.labels == 4) & (f.gt > 0)
+        m = (f.labels == LABELS["box"]) & (f.gt > 0)
         return m, f.gt
     if not f.box_size:
         raise InputError(f"frame {f.frame_id}: no box size in its metadata, cannot use --box-depth geometry")

@@ -35,6 +35,7 @@ import numpy as np
 from orchardgen import frames
 from orchardgen.depth import join
 from orchardgen.errors import InputError
+from orchardgen.vocab import MASKS
 
 SPACES = ("depth", "inverse")
 DEPTH_KINDS = ("planar", "range")
@@ -170,9 +171,9 @@ def label_mask(labels: np.ndarray, mask_name: str) -> np.ndarray:
     """:func:`orchardgen.frames.mask` (the same pixels), fast for uint8 labels: every named mask is a
     contiguous run of ids ``lo..hi``, so one wrapping uint8 comparison ``labels - lo <= hi - lo`` replaces
     ``np.isin`` (about 50x faster at 1080p)."""
-    if mask_name not in frames.MASKS:
+    if mask_name not in MASKS:
         return frames.mask(labels, mask_name)  # its one-line error
-    ids = sorted(frames.MASKS[mask_name])
+    ids = sorted(MASKS[mask_name])
     lo, hi = ids[0], ids[-1]
     if labels.dtype != np.uint8 or ids != list(range(lo, hi + 1)):
         return frames.mask(labels, mask_name)
@@ -185,7 +186,7 @@ _scratch: dict = {}
 def _label_mask_scratch(labels: np.ndarray, mask_name: str) -> np.ndarray:
     """:func:`label_mask` into a buffer of this module, reused from frame to frame (valid until the next
     call; fresh frame-sized arrays cost page faults every frame): one pass for a single id, two for a run."""
-    ids = sorted(frames.MASKS.get(mask_name, ()))
+    ids = sorted(MASKS.get(mask_name, ()))
     if labels.dtype != np.uint8 or not ids or ids != list(range(ids[0], ids[-1] + 1)):
         return label_mask(labels, mask_name)
     key = labels.shape

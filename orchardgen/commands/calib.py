@@ -10,10 +10,11 @@ import click
 
 from orchardgen.commands.sensors import sensor_options
 from orchardgen.commands.types import FiniteFloat, finite, number_list, split_options
+from orchardgen import vocab
 from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.calib")
-MASK_NAMES = ("trunk", "tree", "spur", "branch", "box")
+MASK_NAMES = tuple(vocab.MASKS)
 MASKS = click.Choice(list(MASK_NAMES))
 SPACES = ("depth", "inverse")
 #: Largest mask erosion radius (px): the disc kernel is (2r+1)² and a larger one erases any mask anyway.

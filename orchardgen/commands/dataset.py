@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_FAILED, RENDER_DEVICES
 
 log = logging.getLogger("orchardgen.dataset")
 
@@ -106,7 +107,7 @@ def _default_task_index(task_index):
 @click.option("--jobs", "jobs_n", type=click.IntRange(min=1), default=1, show_default=True,
               help="Local render processes at once (threads are shared between them).")
 @click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
+@click.option("--device", type=click.Choice(RENDER_DEVICES),
               help="Cycles device (default: the scene recipe's).")
 @click.option("--gpu-mode", type=click.Choice(["per-task", "all"]), default="per-task", show_default=True,
               help="With several GPUs: one GPU per local job (CUDA_VISIBLE_DEVICES), or all GPUs for each job.")
@@ -138,7 +139,7 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
         click.echo(f"{out}: every task is done but the dataset does not validate ({len(r['problems'])} problem(s));"
                    " dataset.json not written", err=True)
     if r["failed"] or r["failed_before"] or r["problems"]:  # a requeued job must not report success
-        raise SystemExit(1)
+        raise SystemExit(EXIT_FAILED)
 
 
 @group.command("submit")
@@ -189,7 +190,7 @@ def submit_cmd(recipe, out, executor, array_size, partition, cpus, gpus, time_mi
                 click.echo(f"  {j.job_id}: failed: {str(exc).splitlines()[-1] if str(exc) else exc!r}", err=True)
                 failed += 1
         if failed:
-            raise SystemExit(1)
+            raise SystemExit(EXIT_FAILED)
 
 
 @group.command("status")
@@ -223,7 +224,7 @@ def finalize_cmd(data) -> None:
         for p in exc.problems:
             click.echo(f"INVALID {p}")
         click.echo(str(exc), err=True)
-        raise SystemExit(1) from None
+        raise SystemExit(EXIT_FAILED) from None
     click.echo(f"wrote {Path(data) / 'dataset.json'}: {doc['totals']['shards']} shards, {doc['totals']['frames']} frames")
 
 
@@ -240,7 +241,7 @@ def validate_cmd(data, sample_every) -> None:
         for p in problems:
             click.echo(f"INVALID {p}")
         click.echo(f"{data}: {len(problems)} problem(s)", err=True)
-        raise SystemExit(1)
+        raise SystemExit(EXIT_FAILED)
     click.echo(f"{data}: valid")
 
 

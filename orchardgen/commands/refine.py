@@ -8,8 +8,8 @@ from orchardgen.commands.types import parse_size, split_options
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.refine.config import RefineConfig
+from orchardgen.vocab import EXIT_RESUMABLE
 
-EXIT_RESUMABLE = 75  # = orchardgen.train.checkpoint.EXIT_RESUMABLE (kept here: --help must not import torch)
 SCORE_AT_HELP = ("working: at the working size against nearest-resized ground truth (the seed's protocol); full:"
                  " at the frame's resolution, the refined map upsampled by nearest neighbour.")
 

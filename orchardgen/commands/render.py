@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from orchardgen.errors import InputError
+from orchardgen.vocab import RENDER_DEVICES
 
 log = logging.getLogger("orchardgen.render")
 
@@ -36,7 +37,7 @@ def parse_resolution(value: str | None):
 @click.option("--material", help="Bark material (default: the recipe's).")
 @click.option("--texture-dir", type=click.Path(), help="Your own bark images (colour + normal map) instead.")
 @click.option("--denoise", type=click.Choice(["none", "oidn"]), help="Denoiser (default: the recipe's).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
+@click.option("--device", type=click.Choice(RENDER_DEVICES),
               help="Cycles device (default: the recipe's; auto = OptiX, then CUDA, then HIP, then CPU).")
 @click.option("--gt-only", is_flag=True, help="Depth and labels only: 1 sample, no denoising, no bounces.")
 @click.option("--preview", is_flag=True, help="Also write a contact sheet per frame (<frame_id>.preview.png).")
@@ -96,10 +97,10 @@ def devices_cmd() -> None:
     """The render devices Cycles reports on this machine (in a fresh Blender process)."""
     from orchardgen.scene.run import list_devices
 
-    found = list_devices()
-    from orchardgen.render.devices import GPU_TYPES
+    from orchardgen.render.devices import pick
 
-    auto = next((t for t in GPU_TYPES if t in found), "CPU")
+    found = list_devices()
+    auto = pick("auto", found)
     for t, names in found.items():
         click.echo(f"{t:6s} {len(names)}: {', '.join(names)}")
     click.echo(f"--device auto would use: {auto.lower()}")

@@ -10,9 +10,8 @@ from orchardgen.commands.types import parse_size
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.selfsup.config import SelfsupConfig
+from orchardgen.vocab import EXIT_RESUMABLE, TORCH_DEVICES
 
-EXIT_RESUMABLE = 75  # = orchardgen.train.checkpoint.EXIT_RESUMABLE (kept here: --help must not import torch)
-DEVICES = ("auto", "cpu", "cuda")
 
 
 @click.group("selfsup")
@@ -46,7 +45,7 @@ def _size(text):
 @click.option("--seed", type=int, help=_default("seed"))
 @click.option("--resume", is_flag=True, help="Continue from RUN/latest (optimizer, schedule position, RNG).")
 @click.option("--max-steps", type=click.IntRange(min=1), help="Stop after this many steps (with a latest checkpoint).")
-@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(TORCH_DEVICES), default="auto", show_default=True)
 def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, batch, lr, seed, resume, max_steps,
               device) -> None:
     """Train depth and pose networks by view synthesis (photometric loss with per-pixel minimum and auto-mask,
@@ -95,7 +94,7 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
 @click.option("--split", help="Only this split.")
 @click.option("--scale", type=click.Choice(["none", "median"]), default="none", show_default=True,
               help="median: each frame × median(GT)/median(prediction), the monocular protocol (reads the GT).")
-@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(TORCH_DEVICES), default="auto", show_default=True)
 def predict_cmd(data, run_dir, name, split, scale, device) -> None:
     """Depth of every frame as a metric prediction set (for eval); with predicted poses the set records the
     sequences' pose error (ATE/RPE) in its predictions.json."""

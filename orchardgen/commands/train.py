@@ -10,9 +10,9 @@ from pathlib import Path
 import click
 
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_RESUMABLE
 
 log = logging.getLogger("orchardgen.train")
-EXIT_RESUMABLE = 75  # = orchardgen.train.checkpoint.EXIT_RESUMABLE (kept here: --help must not import torch)
 
 
 def check_device(device: str | None) -> None:

@@ -10,6 +10,7 @@ import click
 
 from orchardgen.commands.types import FiniteFloat
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_INPUT
 
 log = logging.getLogger("orchardgen.trees")
 
@@ -35,7 +36,7 @@ def validate(files) -> None:
             continue
         click.echo(f"ok {f} ({len(tree)} cylinders)")
     if bad:
-        raise SystemExit(2)
+        raise SystemExit(EXIT_INPUT)
 
 
 @group.command("info")

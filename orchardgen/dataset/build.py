@@ -44,17 +44,17 @@ from orchardgen.scene import job as jobs
 from orchardgen.scene import recipe as scene_recipes
 from orchardgen.scene.run import RenderProcess, list_devices, run_job
 from orchardgen.trees import model
+from orchardgen.vocab import RENDER_GPU_DEVICES
 
 log = logging.getLogger("orchardgen.dataset")
 
 WORK_STAMP = ".task.json"  # in DATA/.work/<task_id>/: which configuration rendered the frames there
-GPU_DEVICES = ("cuda", "optix", "hip")
 
 
 def check_device(wanted: str | None) -> None:
     """A GPU device that Cycles does not report is refused before anything is written (one worker process
     lists the devices; ``auto`` and ``cpu`` need no check)."""
-    if wanted not in GPU_DEVICES:
+    if wanted not in RENDER_GPU_DEVICES:
         return
     found = list_devices()
     if wanted.upper() not in found:

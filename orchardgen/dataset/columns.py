@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from orchardgen import camera, frames, ids
+from orchardgen.vocab import LABELS, PIXEL_MAPS
 
 #: ``orchardgen.shard/<SCHEMA_VERSION>``; /2 added ``camera_params``, /3 the pruning ground truth (``part_ids``,
 #: ``cylinder_ids``, ``radius``, ``parts``), /4 the RGB and label codecs (``rgb_qoi``, ``rgb_zstd``, ``labels_zstd``).
@@ -220,7 +221,7 @@ def _json(out: str):
 
 # ------------------------------------------------------------------------------------------ validators
 
-KNOWN_LABELS = np.array(sorted(frames.LABELS.values()), dtype=np.uint8)
+KNOWN_LABELS = np.array(sorted(LABELS.values()), dtype=np.uint8)
 #: Largest image side and pixel count a shard row may claim (checked before anything of that size is decoded).
 MAX_SIDE = 16384
 MAX_PIXELS = 1 << 28
@@ -420,7 +421,7 @@ def _check_meta(cell, row) -> list[str]:
 
 # ------------------------------------------------------------------------------ pruning ground truth
 
-_RAW = {"part_ids": "<i4", "cylinder_ids": "<i4", "radius": "<f4"}
+_RAW = {m.name: m.raw for m in PIXEL_MAPS}
 
 
 def _instances(name: str):
@@ -521,25 +522,14 @@ COLUMNS: tuple[Column, ...] = (
            validate=_check_choice("depth_kind", lambda k: k in ("planar", "range"), "planar or range"),
            default="planar"),
     Column("camera_params", _S,
-           lambda src: json.dumps(src.meta.get("camera_params") or src.meta.get("lens"), sort_keys=True),
+           lambda src: json.dumps(src.meta.get("camera_params"), sort_keys=True),
            "JSON of the lens (pinhole: lens, sensor, shift; fisheye: FisheyeLens fields)",
            decode=_json("camera_params"), validate=_check_lens, needs=("camera_model",), since=2),
     Column("meta_json", _S, lambda src: json.dumps(src.meta, sort_keys=True),
            "the frame's full metadata (lens, lighting, render settings, versions; no timings)",
            decode=_json("meta"), validate=_check_meta, outputs=("meta",)),
-    Column("part_ids", _BIN, _instances("part_ids"),
-           "raw little-endian int32, H·W values (zstd column): the id of the tree part each pixel shows (the"
-           " `parts` record's id), 0 = no tree part; null in frames rendered without the tree",
-           decode=_raw_map("part_ids"), validate=_check_raw_map("part_ids"), needs=("width", "height"),
-           binary=True, since=3),
-    Column("cylinder_ids", _BIN, _instances("cylinder_ids"),
-           "raw little-endian int32, H·W values: 1 + the row of the cylinder in the tree model's `cylinders`"
-           " (`DATA/trees/<tree_id>.json`), 0 elsewhere", decode=_raw_map("cylinder_ids"),
-           validate=_check_raw_map("cylinder_ids"), needs=("width", "height"), binary=True, since=3),
-    Column("radius", _BIN, _instances("radius"),
-           "raw little-endian float32, H·W values: radius in metres of the cylinder surface the pixel shows"
-           " (along its taper), 0 elsewhere", decode=_raw_map("radius"), validate=_check_raw_map("radius"),
-           needs=("width", "height"), binary=True, since=3),
+    *(Column(m.name, _BIN, _instances(m.name), m.doc, decode=_raw_map(m.name), validate=_check_raw_map(m.name),
+             needs=("width", "height"), binary=True, since=m.since) for m in PIXEL_MAPS),
     Column("parts", _S, lambda src: None if src.parts is None else json.dumps(src.parts),
            "JSON list of the frame's part records: id, part, kind, parent, cut_point_world, cut_point_px,"
            " cut_point_depth, base_diameter, length, pixels, cut_visible", decode=_json("parts"),

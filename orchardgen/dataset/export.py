@@ -23,9 +23,10 @@ import numpy as np
 
 from orchardgen import atomic, frames, ids
 from orchardgen.errors import InputError
+from orchardgen.vocab import KIND_LABELS
 
 FORMATS = ("files", "coco")
-CATEGORIES = [{"id": 1, "name": "trunk"}, {"id": 2, "name": "branch"}, {"id": 3, "name": "spur"}]
+CATEGORIES = [{"id": i, "name": k} for k, i in KIND_LABELS.items()]
 CATEGORY_OF_KIND = {c["name"]: c["id"] for c in CATEGORIES}
 
 

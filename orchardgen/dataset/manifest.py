@@ -19,7 +19,7 @@ from orchardgen.dataset import fields
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import shard as shards
 from orchardgen.errors import InputError
-from orchardgen.scene.recipe import TREE_KINDS
+from orchardgen.vocab import LABELS, TREE_KINDS
 
 MANIFEST_SCHEMA = "orchardgen.dataset-manifest/1"
 
@@ -61,7 +61,7 @@ def finalize(data_dir, check: bool = True) -> dict:
         "name": plan["name"],
         "plan_sha256": plan["sha256"],
         "conventions": frames.CONVENTIONS,
-        "label_ids": frames.LABELS,
+        "label_ids": LABELS,
         "shard_schema": shards.SHARD_SCHEMA,
         "scene": plan["scene"],
         "render": plan["render"],

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 from orchardgen import atomic, frames, ids
 from orchardgen.dataset import columns, fields
 from orchardgen.errors import InputError
+from orchardgen.vocab import LABELS
 
 SHARD_SCHEMA = f"orchardgen.shard/{columns.SCHEMA_VERSION}"
 SIDECAR_SCHEMA = "orchardgen.sidecar/1"
@@ -56,7 +57,7 @@ def file_metadata(task: dict, first_meta: dict, rgb_codec: str = "png") -> dict:
         "labels_codec": labels_codec(rgb_codec),
         "schema": SHARD_SCHEMA,
         "conventions": frames.CONVENTIONS,
-        "label_ids": frames.LABELS,
+        "label_ids": LABELS,
         "box_size_m": first_meta.get("box_size") or None,
         "task": {k: task[k] for k in ("task_id", "tree_id", "split", "material", "camera_set", "seed")},
         "versions": first_meta.get("versions", {}),

@@ -27,12 +27,13 @@ import numpy as np
 
 from orchardgen.depth import metrics
 from orchardgen.lsq import dot
+from orchardgen.vocab import KIND_LABELS
 
 #: Diameter bin edges in millimetres: < 5, 5–10, 10–20, > 20 mm.
 DIAMETER_BINS_MM = (5.0, 10.0, 20.0)
 #: GT depth range of the pixels scored (metres), as ``eval --range`` by default.
 DEPTH_RANGE = (0.01, 20.0)
-CLASSES = {"trunk": 1, "branch": 2, "spur": 3}
+CLASSES = KIND_LABELS
 BY = ("part", "diameter")
 #: What the scorer reads of each frame.
 COLUMNS = ("depth", "labels", "part_ids", "radius", "parts", "cam2world", "depth_kind")

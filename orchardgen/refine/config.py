@@ -13,9 +13,9 @@ from pathlib import Path
 
 from orchardgen.config import Table, check_schema, fill, opt
 from orchardgen.errors import InputError
+from orchardgen.vocab import TARGETS
 
 SCHEMA = "orchardgen.refine/1"
-TARGETS = ("trunk", "tree", "spur")
 SELECT = {"rmse": "val_rmse_per_view", "silog": "val_loss", "abs_rel": "val_abs_rel_per_view"}
 """``select`` → the validation value (a key of the history's rows) that picks ``best`` and drives early stopping."""
 SCORE_AT = ("working", "full")

@@ -20,11 +20,11 @@ import cv2
 import numpy as np
 
 from orchardgen.errors import InputError
-from orchardgen.frames import MASKS
+from orchardgen.vocab import IMAGENET_MEAN, IMAGENET_STD, MASKS, SAMPLE_MASKS
 
-MASK_NAMES = ("trunk", "tree", "spur", "box")
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+MASK_NAMES = SAMPLE_MASKS
+_MEAN = np.array(IMAGENET_MEAN, np.float32)
+_STD = np.array(IMAGENET_STD, np.float32)
 SHUFFLE_BUFFER = 16
 """Groups held by the training shuffle buffer."""
 
@@ -47,7 +47,7 @@ def _prepare(f: dict, pred: np.ndarray, size: tuple[int, int], calib, full: bool
     K[1] *= H / h
     K[0, 2] = (f["K"][0, 2] + 0.5) * W / w - 0.5
     K[1, 2] = (f["K"][1, 2] + 0.5) * H / h - 0.5
-    v = {"rgb": ((rgb - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1), "depth_in": dep[None],
+    v = {"rgb": ((rgb - _MEAN) / _STD).transpose(2, 0, 1), "depth_in": dep[None],
          "gt": gt, "masks": np.stack([np.isin(labels, MASKS[m]) for m in MASK_NAMES]), "K": K,
          "cam2world": f["cam2world"], "frame_id": f["frame_id"], "view": f["view"]}
     if full:

@@ -12,9 +12,7 @@ import shutil
 import subprocess
 
 from orchardgen.scene import protocol
-
-GPU_TYPES = ("OPTIX", "CUDA", "HIP")
-CHOICES = ("auto", "cpu", "cuda", "optix", "hip")
+from orchardgen.vocab import CYCLES_GPU_TYPES
 
 
 class DeviceMissing(Exception):
@@ -25,7 +23,7 @@ def enumerate_devices(bpy) -> dict[str, list[str]]:
     """{'OPTIX': [names], 'CUDA': [...], 'HIP': [...], 'CPU': [...]} as Cycles reports them."""
     prefs = bpy.context.preferences.addons["cycles"].preferences
     out: dict[str, list[str]] = {}
-    for t in GPU_TYPES:
+    for t in CYCLES_GPU_TYPES:
         try:
             prefs.compute_device_type = t
         except TypeError:  # not compiled into this build
@@ -50,9 +48,9 @@ def list_devices_main() -> int:
 
 
 def pick(wanted: str, available: dict[str, list[str]]) -> str:
-    """The Cycles device type to use for ``wanted`` (one of CHOICES)."""
+    """The Cycles device type to use for ``wanted`` (one of :data:`orchardgen.vocab.RENDER_DEVICES`)."""
     if wanted == "auto":
-        return next((t for t in GPU_TYPES if t in available), "CPU")
+        return next((t for t in CYCLES_GPU_TYPES if t in available), "CPU")
     t = wanted.upper()
     if t == "CPU":
         return "CPU"

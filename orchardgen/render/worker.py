@@ -44,6 +44,7 @@ from orchardgen.scene.objects import (BoxObject, CylindersObject, PlaneObject, R
 from orchardgen.trees import mesh as meshing
 from orchardgen.trees import model
 from orchardgen.trees import parts as pruning
+from orchardgen.vocab import EXIT_INPUT
 
 NO_HIT = 1e9  # Cycles writes 1e10 where a ray hits nothing
 
@@ -494,7 +495,6 @@ def run(job: RenderJob) -> None:
             "K": K.tolist(),
             "cam2world": cam2world.tolist(),
             "box_to_world": plain(fr.box_to_world),
-            "lens": lens.to_dict(),
             "camera_params": lens.to_dict(),
             "conventions": job.conventions,
             "render": {**job.settings.recorded(fr.frame_id), "device": device_info["device"],
@@ -508,7 +508,7 @@ def run(job: RenderJob) -> None:
         instances = None
         if truth is not None:
             meta["parts"] = truth.parts
-            instances = {"part_ids": truth.part_ids, "cylinder_ids": truth.cylinder_ids, "radius": truth.radius}
+            instances = truth.pixel_maps()
         timings = {"render_s": t_render, "exr_read_s": t_read, "parts_s": t_parts}
         meta["timings"] = timings
         frames.write(out, fr.frame_id, rgb, depth, labels, meta, instances=instances)
@@ -583,7 +583,7 @@ def main(argv=None) -> int:
     args = protocol.parse_argv(argv)
     if args is None:
         print(protocol.USAGE, file=sys.stderr)
-        return 2
+        return EXIT_INPUT
     from orchardgen.render import devices
 
     if args[0] == "list-devices":
@@ -594,12 +594,12 @@ def main(argv=None) -> int:
         job = RenderJob.from_json(Path(args[1]).read_text(), where=args[1])
     except InputError as exc:
         print(protocol.format_input_error(str(exc)), file=sys.stderr, flush=True)
-        return 2
+        return EXIT_INPUT
     try:
         run(job)
     except devices.DeviceMissing as exc:
         print(protocol.format_input_error(str(exc)), file=sys.stderr, flush=True)
-        return 2
+        return EXIT_INPUT
     return 0
 
 

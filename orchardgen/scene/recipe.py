@@ -15,16 +15,15 @@ from pathlib import Path
 
 from orchardgen.config import REQUIRED, Spec, Table, _show, check_schema, fill, opt, read_field, read_value
 from orchardgen.errors import InputError
+from orchardgen.vocab import RENDER_DEVICES, TREE_KINDS
 
 SCHEMA = "orchardgen.scene/1"
 BARK_MATERIALS = ("bark_brown", "bark_brown_02", "willow_bark", "willow_bark_02")
 LIGHTING_PRESETS = ("overcast", "sun", "low_light")
 DENOISERS = ("none", "oidn")
-DEVICES = ("auto", "cpu", "cuda", "optix", "hip")
 SHOT_TYPES = ("levels", "arc", "multiview", "fixed", "sequence")
 SEQUENCE_PATHS = ("row", "arc")
 LOOKS = ("ahead", "tree")
-TREE_KINDS = ("trunk", "branch", "spur")
 OFFSET_MODES = ("isotropic", "away")
 ORIENTATIONS = ("look_at", "reference")
 BOX_MATERIALS = ("metal", "noisy_metal")
@@ -41,7 +40,7 @@ class RenderSettings:
     seed: int = opt(0, lo=0, hi=2**31 - 1, doc="scene seed: camera offsets, lighting variation, Cycles seed")
     segments: int = opt(32, lo=3, hi=256, doc="vertices per ring of each tree cylinder")
     max_bounces: int = opt(4, lo=0, hi=1024)
-    device: str = opt("auto", choices=DEVICES)
+    device: str = opt("auto", choices=RENDER_DEVICES)
     seed_per_frame: bool = opt(False, doc="each frame's Cycles seed drawn from the seed and the frame's id")
 
 

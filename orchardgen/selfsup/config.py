@@ -11,10 +11,11 @@ from dataclasses import asdict, dataclass, fields
 
 from orchardgen.config import Table, check_schema, fill, opt
 from orchardgen.errors import InputError
+from orchardgen.vocab import TARGETS
 
 SCHEMA = "orchardgen.selfsup/1"
 POSES = ("predicted", "gt")
-SCORE_MASKS = ("tree", "trunk", "spur", "all")
+SCORE_MASKS = (*TARGETS, "all")
 SELECT = ("headline", "photometric")
 
 

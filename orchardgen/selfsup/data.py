@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from orchardgen.errors import InputError
-from orchardgen.frames import MASKS
+from orchardgen.vocab import MASKS
 
 #: What a frame of a sequence needs (stored or decoded names).
 FRAME_COLUMNS = ("frame_id", "view", "shot", "group_id", "rgb", "depth", "labels", "K", "cam2world", "camera_model")

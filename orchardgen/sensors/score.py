@@ -19,8 +19,9 @@ import numpy as np
 
 from orchardgen import frames
 from orchardgen.depth import metrics
+from orchardgen.vocab import TREE_KINDS
 
-CLASSES = ("trunk", "branch", "spur")
+CLASSES = TREE_KINDS
 
 
 def is_sensor_set(pred_set) -> bool:

@@ -6,7 +6,7 @@ A killed job: checkpoints are written to a temporary directory and swapped in by
 any moment leaves a complete ``latest/`` (or, between the two renames, ``.old-latest/``, which
 :func:`latest_dir` finds). :class:`StopOnSignal` turns SIGTERM (what SLURM sends before it kills a job)
 into a request the loop honours at its next safe point: it saves ``latest/`` and the command exits with
-:data:`EXIT_RESUMABLE`.
+:data:`orchardgen.vocab.EXIT_RESUMABLE`.
 """
 
 from __future__ import annotations
@@ -23,10 +23,6 @@ from pathlib import Path
 import torch
 
 from orchardgen.errors import InputError
-
-EXIT_RESUMABLE = 75
-"""Exit status of a run stopped by SIGTERM after saving ``latest/`` (EX_TEMPFAIL, sysexits.h: try again;
-rerun with ``--resume``)."""
 
 
 class StopOnSignal:

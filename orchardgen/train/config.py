@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from orchardgen.config import Table, check_schema, fill, opt
+from orchardgen.vocab import TARGETS
 
 SCHEMA = "orchardgen.train/1"
 LORA_TARGETS = ("qv", "qkv", "qkvo")
@@ -44,7 +45,7 @@ class TrainConfig:
     scaleformer_layers: int = opt(1, lo=1, hi=2, section="model", doc="scaleformer head: decoder layers")
     daa_tune_dpt: bool = opt(False, section="model", doc="daa: also train the DPT neck and head")
     size: int = opt(266, lo=14, hi=4096, section="data", doc="training crop, a multiple of 14")
-    target: str = opt("trunk", choices=("trunk", "tree", "spur", "all"), section="data",
+    target: str = opt("trunk", choices=(*TARGETS, "all"), section="data",
                       doc="supervised mask (all: every pixel with a surface)")
     depth_range: tuple[float, float] = opt((0.05, 20.0), lo=0, section="data")
     batch_size: int = opt(4, lo=1, section="data")

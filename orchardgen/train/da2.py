@@ -28,9 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from orchardgen.errors import InputError
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from orchardgen.vocab import IMAGENET_MEAN, IMAGENET_STD
 
 
 def tiny_config(max_depth: int = 20, hidden: int = 32, layers: int = 4, heads: int = 2):

@@ -31,10 +31,10 @@ import cv2
 import numpy as np
 import torch
 
-from orchardgen.frames import MASKS
-from orchardgen.train.da2 import IMAGENET_MEAN, IMAGENET_STD, lower_bound_size
+from orchardgen.vocab import IMAGENET_MEAN, IMAGENET_STD, MASKS, SAMPLE_MASKS
+from orchardgen.train.da2 import lower_bound_size
 
-MASK_NAMES = ("trunk", "tree", "spur", "box")
+MASK_NAMES = SAMPLE_MASKS
 #: With target "all" (ShardFrames(all_mask=True)) samples carry a fifth mask, MASK_NAMES + ALL_MASK: every
 #: pixel with a surface in the depth range.
 ALL_MASK = ("all",)

@@ -33,11 +33,12 @@ import numpy as np
 from orchardgen import atomic
 from orchardgen.ids import check as check_id
 from orchardgen.errors import InputError, parse_json, read_text
+from orchardgen.vocab import KIND_LABELS
 
 SCHEMA = "orchardgen.tree/1"
 ARCHITECTURES = ("envy", "ufo", "qsm", "other")
 #: Cylinder kinds and their class ids in the label images (DESIGN §3).
-KINDS = {"trunk": 1, "branch": 2, "spur": 3}
+KINDS = KIND_LABELS  # a cylinder's kind code is its label id
 KIND_NAMES = {v: k for k, v in KINDS.items()}
 FRAME = {"origin": "trunk base", "up": "+z", "row": "+x"}
 #: Decimal places kept when writing coordinates and radii (0.1 µm).

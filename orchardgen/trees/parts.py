@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from orchardgen.trees.model import KIND_NAMES, Tree
+from orchardgen.vocab import PIXEL_MAPS
 
 #: Extra room around each cylinder's box in the grid (the mesh lies within the true cylinder; depth noise).
 MARGIN = 0.002
@@ -374,6 +375,10 @@ class FrameTruth:
     radius: np.ndarray  # (H, W) float32 metres, 0 elsewhere
     parts: list[dict]  # the parts table
     distance: np.ndarray  # (n,) surface distance of each matched pixel (diagnostics)
+
+    def pixel_maps(self) -> dict[str, np.ndarray]:
+        """The per-pixel maps by name (:data:`orchardgen.vocab.PIXEL_MAPS`: what a frame's ``.parts.exr`` holds)."""
+        return {m.name: getattr(self, m.name) for m in PIXEL_MAPS}
 
 
 def _camera_points(depth, mask, K, fish):
