@@ -23,25 +23,13 @@ def group() -> None:
 
 def _estimate(plan: dict, data_dir: Path) -> dict:
     """Time a short render of the plan's first task (2 frames) and scale it to the whole plan."""
-    from dataclasses import replace
-
-    from orchardgen.dataset import plan as plans
+    from orchardgen.dataset.build import task_job
     from orchardgen.scene import job as jobs
-    from orchardgen.scene import recipe as scene_recipes
     from orchardgen.scene.run import run_job
-    from orchardgen.trees import model
 
-    task = plan["tasks"][0]
-    scene = scene_recipes.load(plan["scene"]["path"])
-    cs = scene.camera_sets[task["camera_set"]]
-    if plan["render"].get("resolution"):
-        cs = replace(cs, resolution=tuple(plan["render"]["resolution"]))
-    tree_path = plans.tree_path(data_dir, task)
     threads = jobs.cpu_threads()
     with tempfile.TemporaryDirectory(prefix=".estimate-", dir=data_dir) as tmp:
-        job = jobs.build(scene, model.load(tree_path), tree_path, cs, out_dir=tmp, seed=task["seed"],
-                         samples=plan["render"]["samples"], gt_only=plan["render"]["gt_only"],
-                         material=task["material"], denoise=plan["render"]["denoise"], threads=threads)
+        job = task_job(data_dir, plan, plan["tasks"][0], tmp, threads)
         job = job.updated(frames=job.frames[:2])
         res = run_job(job, Path(tmp) / ".job.json")
     per_frame = sum(f["frame_s"] for f in res["frames"]) / len(res["frames"])

@@ -115,30 +115,37 @@ def task_lock(data_dir, task):
         os.close(fd)
 
 
-def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None, device: str | None = None,
-             env: dict | None = None, renderer: RenderProcess | None = None) -> dict:
-    """Render one task and write its shard and sidecar. Returns the sidecar. ``renderer``: a render process
-    that renders several tasks in sequence (its own ``env``); without it the task gets a fresh process."""
+def task_job(data_dir, plan: dict, task: dict, out_dir, threads: int, device: str | None = None) -> jobs.RenderJob:
+    """The render job of one planned task (its scene, camera set at the plan's resolution, tree, seed and
+    render settings), writing its frames to ``out_dir``."""
     data = Path(data_dir)
     scene = scene_recipes.load(plan["scene"]["path"])
     if plans.scene_identity(scene) != plan["scene"]["sha256"]:
         raise InputError(f"{plan['scene']['path']}: the scene recipe changed since {data / 'plan.json'} was made")
     render = plan["render"]
-    codec = render.get("rgb_codec", drecipes.DEFAULT_RGB_CODEC)
-    if codec not in frames.RGB_CODECS:
-        raise InputError(f"{data / 'plan.json'}: render.rgb_codec: must be one of"
-                         f" {', '.join(frames.RGB_CODECS)}, got {codec!r}"[:300])
     cs = scene.camera_sets[task["camera_set"]]
     if render.get("resolution"):
         cs = replace(cs, resolution=tuple(render["resolution"]))
     tree_path = plans.tree_path(data, task)
-    tree = model.load(tree_path)
-    work = work_path(data, task)
-    job = jobs.build(scene, tree, tree_path, cs, out_dir=work, seed=task["seed"], samples=render["samples"],
-                     gt_only=render["gt_only"], material=task["material"], denoise=render["denoise"], threads=threads,
-                     device=device)
+    job = jobs.build(scene, model.load(tree_path), tree_path, cs, out_dir=out_dir, seed=task["seed"],
+                     samples=render["samples"], gt_only=render["gt_only"], material=task["material"],
+                     denoise=render["denoise"], threads=threads, device=device)
     if len(job.frames) != task["frames"]:
         raise RuntimeError(f"task {task['task_id']}: {len(job.frames)} frames, the plan says {task['frames']}")
+    return job
+
+
+def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None, device: str | None = None,
+             env: dict | None = None, renderer: RenderProcess | None = None) -> dict:
+    """Render one task and write its shard and sidecar. Returns the sidecar. ``renderer``: a render process
+    that renders several tasks in sequence (its own ``env``); without it the task gets a fresh process."""
+    data = Path(data_dir)
+    codec = plan["render"].get("rgb_codec", drecipes.DEFAULT_RGB_CODEC)
+    if codec not in frames.RGB_CODECS:
+        raise InputError(f"{data / 'plan.json'}: render.rgb_codec: must be one of"
+                         f" {', '.join(frames.RGB_CODECS)}, got {codec!r}"[:300])
+    work = work_path(data, task)
+    job = task_job(data, plan, task, work, threads, device)
     # Each frame records its task's config hash: the worker reuses a frame only when it matches.
     job = job.updated(resume=True, frames=[replace(f, meta={**f.meta, "config_hash": task["config_hash"]})
                                            for f in job.frames])

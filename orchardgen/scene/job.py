@@ -13,10 +13,10 @@ import numpy as np
 from orchardgen import __version__, camera
 from orchardgen.errors import InputError
 from orchardgen.frames import CONVENTIONS
-from orchardgen.vocab import LABELS
 from orchardgen.scene.objects import (JOB_VERSION, Bark, BoxAnchor, CylindersObject, FrameSpec, Lighting,
                                      PlaneObject, RenderJob, RenderSettings, SceneObject, Sun, TreeObject)
 from orchardgen.scene.recipe import BARK_MATERIALS, CameraSet, SceneRecipe
+from orchardgen.vocab import LABELS
 from orchardgen.scene.shots import CameraLenses, camera_lenses, expand, name_key
 from orchardgen.trees import model
 
