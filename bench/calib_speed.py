@@ -171,10 +171,11 @@ def state_bytes(data, mask: str) -> int:
     import pickle
 
     from orchardgen.calib import fit as cfit
+    from orchardgen.dataset.select import entries_for
 
     spec = cfit.FitSpec(mask=mask)
     return sum(len(pickle.dumps((p["moments"], p["cuts"])))
-               for p in (cfit._pass1((str(data), "bench", e, spec, "val")) for e in cfit.entries_for(data)))
+               for p in (cfit._pass1((str(data), "bench", e, spec, "val")) for e in entries_for(data)))
 
 
 def fit_child(data: str, mask: str, jobs: int) -> dict:
@@ -197,9 +198,8 @@ def fit_child(data: str, mask: str, jobs: int) -> dict:
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     t0, c0 = time.perf_counter(), time.process_time()
-    cfit.fit(data, "bench", cfit.FitSpec(mask=mask), jobs=jobs)
+    cfit.fit(data, "bench", cfit.FitSpec(mask=mask), jobs=jobs)  # its workers are waited for when it returns
     wall = time.perf_counter() - t0
-    cfit.close_workers()  # (waited for: their CPU time is counted below)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     out = {"wall_s": wall, "cpu_s": time.process_time() - c0 + kids.ru_utime + kids.ru_stime,
            "peak_rss_mb": peak_rss_mb()}
@@ -228,8 +228,10 @@ def main():
         else:
             print(json.dumps((stream if mode == "stream" else lstsq)(int(rest[0]))))
         return
-    from orchardgen.calib import data as cdata, fit as cfit, sweep as sw
+    from orchardgen.calib import fit as cfit, sweep as sw
     from orchardgen.dataset.recipe import DEFAULT_RGB_CODEC
+    from orchardgen.dataset.select import entries_for
+    from orchardgen.depth import pairs as dpairs
     from orchardgen.depth.predictions import PredictionSet
 
     def timed(fn):
@@ -248,7 +250,7 @@ def main():
         ps = PredictionSet(data, "bench")
 
         def read():
-            for _ in cdata.iter_pairs(data, ps, cfit.entries_for(data)):
+            for _ in dpairs.iter_pairs(data, ps, entries_for(data)):
                 pass
         return timed(read)[:2]
 
@@ -262,7 +264,7 @@ def main():
         frames = json.loads((data / "dataset.json").read_text())["totals"]["frames"]
         for d in (data, old, zpred):  # page cache warm for everyone
             if d is not None:
-                for _ in cdata.iter_pairs(d, PredictionSet(d, "bench"), cfit.entries_for(d)):
+                for _ in dpairs.iter_pairs(d, PredictionSet(d, "bench"), entries_for(d)):
                     pass
         print(f"shards in the default codec ({DEFAULT_RGB_CODEC}: labels as zstd, what `dataset build` writes);"
               f" rates are wall-clock in this process, CPU-time rates (per CPU-second) beside them; each the"
@@ -282,7 +284,7 @@ def main():
                   f" {t_dec / t_fit:.2f}x the decode rate")
             print(f"  calibrate fit scoring from pixels in a second read (the earlier way) {t_two:6.2f} s: one decode"
                   f" per frame is {t_two / t_fit:.2f}x faster")
-            print(f"  calibrate fit --jobs 2 {t_jobs:6.2f} s = {t_fit / t_jobs:.2f}x one process ({len(cfit.entries_for(data))}"
+            print(f"  calibrate fit --jobs 2 {t_jobs:6.2f} s = {t_fit / t_jobs:.2f}x one process ({len(entries_for(data))}"
                   " shards; the workers start once per process and are kept, so the fastest run leaves out their"
                   " start: the fresh-process lines below include it)")
             pairs = []  # fit and sweep one after the other, so that both see the same phase of a shared machine

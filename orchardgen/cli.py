@@ -62,12 +62,6 @@ class _Group(click.Group):
             if ctx.meta.get("orchardgen.verbose"):
                 traceback.print_exception(exc, file=sys.stderr)
             raise _InputFailure(message) from None
-        finally:
-            # The worker processes a calibration command kept for its passes end with the command (a study
-            # runs its commands in one process).
-            calib_fit = sys.modules.get("orchardgen.calib.fit")
-            if calib_fit is not None:
-                calib_fit.close_workers()
 
 
 class _EchoHandler(logging.Handler):

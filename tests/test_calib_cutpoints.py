@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from orchardgen import dataset
-from orchardgen.calib import anchor, data as cdata, evaluate, fit as cfit
-from orchardgen.depth import by_part
+from orchardgen.calib import anchor, data as cdata, fit as cfit
+from orchardgen.depth import by_part, evaluate
 from orchardgen.depth.predictions import PredictionSet, Writer
 from tests.conftest import run_process
 

@@ -13,6 +13,7 @@ import pytest
 
 from orchardgen import dataset, fisheye, frames
 from orchardgen.calib import anchor, data as cdata, sweep as sw
+from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import PredictionSet, Writer
 from orchardgen.errors import InputError
 from tests.conftest import DATA, render_jobs, run_process
@@ -290,7 +291,7 @@ def test_range_and_fisheye_frames_are_refused_unless_told(mixed, cli, tmp_path):
     assert res.exit_code == 0, res.stderr
     # Box geometry of a fisheye frame goes through its own lens, in the depth kind compared.
     n = 0
-    for f in cdata.iter_pairs(d, PredictionSet(d, "planar"), dataset.open(d).select(camera_set="fish"),
+    for f in dpairs.iter_pairs(d, PredictionSet(d, "planar"), dataset.open(d).select(camera_set="fish"),
                               with_geometry=True, depth_kind="planar"):
         if f.box_to_world is None:
             continue
@@ -329,7 +330,7 @@ def test_fisheye_box_depth_map_follows_the_lens():
 
 
 def test_provenance_is_recorded_and_checked(tmp_path, cli):
-    from orchardgen.calib import provenance
+    from orchardgen.depth import provenance
 
     d = make_dataset(tmp_path / "d", (("t0", "train", "box"), ("t1", "train", "box"), ("t2", "val", "box")), n=6)
     ps = _write(d, "a")

@@ -9,6 +9,7 @@ import pytest
 
 from orchardgen import dataset
 from orchardgen.calib import data as cdata, fit as cfit, sweep as sw
+from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import Writer
 from orchardgen import frames
 from tests.test_columns import make_dataset
@@ -90,8 +91,8 @@ def test_label_mask_is_frames_mask():
     rng = np.random.default_rng(0)
     labels = rng.integers(0, 256, (37, 53)).astype(np.uint8)
     for name in frames.MASKS:
-        np.testing.assert_array_equal(cdata.label_mask(labels, name), frames.mask(labels, name))
-        np.testing.assert_array_equal(cdata.label_mask(labels.astype(np.int32), name), frames.mask(labels, name))
+        np.testing.assert_array_equal(dpairs.label_mask(labels, name), frames.mask(labels, name))
+        np.testing.assert_array_equal(dpairs.label_mask(labels.astype(np.int32), name), frames.mask(labels, name))
 
 
 def test_sweep_erosions_from_the_pixel_list(data):
@@ -101,7 +102,7 @@ def test_sweep_erosions_from_the_pixel_list(data):
 
     ps = PredictionSet(data, "good")
     grid = sw.Grid()
-    f = next(cdata.iter_pairs(data, ps, [ds.shards[0]]))
+    f = next(dpairs.iter_pairs(data, ps, [ds.shards[0]]))
     stats, std, left = sw.frame_grid_stats(f, "tree", ps.kind, grid)
     for ei, r in enumerate(grid.erosion):
         region = cdata.eroded(frames.mask(f.labels, "tree"), r) & (f.gt > 0)
@@ -175,7 +176,7 @@ def test_sweep_frame_statistics_equal_each_configuration_computed_alone(data, ho
 
     ps = PredictionSet(data, "good")
     grid = sw.Grid()
-    f = next(cdata.iter_pairs(data, ps, [dataset.open(data).shards[0]]))
+    f = next(dpairs.iter_pairs(data, ps, [dataset.open(data).shards[0]]))
     if how == "signs":
         f.pred = f.pred - np.float32(np.median(f.pred[np.isfinite(f.pred)]))
         f.pred[::7, ::5] = 0.0
@@ -195,19 +196,47 @@ def test_sweep_frame_statistics_equal_each_configuration_computed_alone(data, ho
             np.testing.assert_allclose(stats[ei, :, si], sw._stats(x[:, ok], y[ok]), rtol=1e-10, atol=1e-9)
 
 
-def test_jobs_workers_are_kept_for_the_passes_and_stopped_with_the_command(data, cli, tmp_path, monkeypatch):
+def test_jobs_workers_serve_both_passes_and_stop_with_their_owner(data, cli, tmp_path, monkeypatch):
     """``--jobs 2``: one set of worker processes serves both passes of a fit (the shards' results in shard
-    order, the same numbers as one process), and the CLI stops them when the command ends."""
-    cfit.close_workers()
-    made = []
-    real = cfit.ProcessPoolExecutor
-    monkeypatch.setattr(cfit, "ProcessPoolExecutor", lambda *a, **k: made.append(1) or real(*a, **k))
+    order, the same numbers as one process), and it is stopped when the fit that owns it returns."""
+    from orchardgen import parallel
+
+    made, stopped = [], []
+
+    class Counted(parallel.ProcessPoolExecutor):
+        def __init__(self, *a, **k):
+            made.append(self)
+            super().__init__(*a, **k)
+
+        def shutdown(self, *a, **k):
+            stopped.append(self)
+            super().shutdown(*a, **k)
+
+    monkeypatch.setattr(parallel, "ProcessPoolExecutor", Counted)
     one = cfit.fit(data, "good", cfit.FitSpec(mask="tree"))
+    assert made == []  # one job: nothing started
     two = cfit.fit(data, "good", cfit.FitSpec(mask="tree"), jobs=2, rescore_pixels=True)  # two passes, one pool
-    assert made == [1] and cfit._POOLS
+    assert len(made) == 1 and stopped == made
     _same(one, cfit.fit(data, "good", cfit.FitSpec(mask="tree"), rescore_pixels=True))
     _same(two, one)
     res = cli("calibrate", "fit", data, "--pred", "good", "--mask", "tree", "--jobs", "2", "--out",
               tmp_path / "calib.json")
     assert res.exit_code == 0, res.output
-    assert not cfit._POOLS  # stopped with the command
+    assert len(made) == 2 and stopped == made  # the command's fit owned (and stopped) its own
+
+
+def test_workers_map_in_item_order_and_start_afresh_after_an_error():
+    """:class:`orchardgen.parallel.Workers`: results in the items' order whatever the weights say; an error is
+    the first item's in that order, and the next map starts fresh processes."""
+    from orchardgen import parallel
+
+    items = [3, -1, 5, -2, 7]
+    with parallel.Workers(2) as pool:
+        assert pool.map(abs, items, weights=items) == [abs(i) for i in items]
+        assert pool.map(abs, items, chunksize=2) == [abs(i) for i in items]
+        with pytest.raises(ValueError, match="math domain error"):
+            pool.map(math.sqrt, items, weights=[0, 0, 0, 0, 9])  # the last starts first; item 1 fails first
+        assert pool._pool is None
+        assert pool.map(abs, items) == [abs(i) for i in items]
+    assert pool._pool is None
+    assert parallel.Workers(1).map(abs, items) == [abs(i) for i in items]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from orchardgen import dataset
-from orchardgen.calib import data as cdata
 from orchardgen.depth import join
+from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import PredictionSet, Writer
 from orchardgen.errors import InputError
 from tests.test_columns import make_dataset
@@ -51,7 +51,7 @@ def test_pairs_in_shard_order_with_missing_counted(data, caplog):
         join.coverage(ps, ds.select(tree="t2")).warn()  # nothing missing: no line
     assert [r.getMessage() for r in caplog.records] == ["9 frames have no prediction in p"]
     # calib's frame pairs are the same join.
-    fps = list(cdata.iter_pairs(data, ps, ds.shards, with_geometry=True))
+    fps = list(dpairs.iter_pairs(data, ps, ds.shards, with_geometry=True))
     assert [fp.frame_id for fp in fps] == want and all(fp.K.shape == (3, 3) for fp in fps)
     assert all(fp.box_size == (0.07, 0.07, 0.15) for fp in fps if fp.box_to_world is not None)
 

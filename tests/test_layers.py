@@ -4,7 +4,8 @@ and ``importlib.import_module("...")`` with a literal name):
 * the core (every module under orchardgen/ outside render/, train/, refine/, selfsup/, commands/ and cli.py)
   imports neither bpy nor torch, transformers, peft, nor orchardgen.render, .train, .refine, .selfsup or .commands;
 * render/ never imports torch (or transformers, peft); the torch stages train/, refine/ and selfsup/ never
-  import bpy (or orchardgen.render).
+  import bpy (or orchardgen.render);
+* the sub-packages of orchardgen (calib/, dataset/, depth/, ...) import each other without a cycle.
 """
 
 import ast
@@ -101,3 +102,63 @@ def test_core_imports_no_upper_layer():
 def test_stage_imports(name):
     bad = violations([p for p in ALL if layer(p) == name], lambda p: RULES[name])
     assert not bad, "\n".join(bad)
+
+
+def package_graph(paths=ALL, pkg: Path = PKG) -> dict[str, dict[str, str]]:
+    """sub-package → {sub-package it imports: the first ``file:line`` that does}, for orchardgen's
+    sub-packages (the folders under orchardgen/; modules at the top, like cli.py, are not packages)."""
+    packages = {p.name for p in pkg.iterdir() if p.is_dir() and (p / "__init__.py").is_file()}
+    out: dict[str, dict[str, str]] = {name: {} for name in packages}
+    for p in paths:
+        rel = p.relative_to(pkg).parts
+        if len(rel) < 2 or rel[0] not in packages:
+            continue
+        for line, name in imports(p, pkg.parent):
+            parts = name.split(".")
+            if len(parts) > 1 and parts[0] == pkg.name and parts[1] in packages and parts[1] != rel[0]:
+                out[rel[0]].setdefault(parts[1], f"{p.relative_to(pkg.parent)}:{line}")
+    return out
+
+
+def cycle(graph: dict[str, dict[str, str]]) -> list[str] | None:
+    """One import cycle of the graph (its packages, the first again at the end), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(v):
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph.get(v, {})):
+            if state.get(w) == 1:
+                return path[path.index(w):] + [w]
+            if w not in state and (found := visit(w)):
+                return found
+        state[v] = 2
+        path.pop()
+        return None
+
+    for v in sorted(graph):
+        if v not in state and (found := visit(v)):
+            return found
+    return None
+
+
+def test_the_cycle_check_finds_a_cycle(tmp_path):
+    pkg = tmp_path / "orchardgen"
+    for name, body in (("a", "from orchardgen.b import x\n"), ("b", "def f():\n    from orchardgen.c import y\n"),
+                       ("c", "import orchardgen.a.z\n"), ("d", "from orchardgen import a\n")):
+        (pkg / name).mkdir(parents=True)
+        (pkg / name / "__init__.py").write_text("")
+        (pkg / name / "m.py").write_text(body)
+    graph = package_graph(sorted(pkg.rglob("*.py")), pkg)
+    assert graph["d"] == {"a": "orchardgen/d/m.py:1"}
+    assert cycle(graph) == ["a", "b", "c", "a"]
+    (pkg / "c" / "m.py").write_text("import json\n")
+    assert cycle(package_graph(sorted(pkg.rglob("*.py")), pkg)) is None
+
+
+def test_no_import_cycle_between_packages():
+    graph = package_graph()
+    found = cycle(graph)
+    assert found is None, "import cycle: " + " -> ".join(
+        f"{a} ({graph[a][b]})" for a, b in zip(found, found[1:])) + f" -> {found[-1]}"

@@ -301,7 +301,7 @@ def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, 
 
 
 def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
-    from orchardgen.calib import provenance
+    from orchardgen.depth import provenance
     from orchardgen.depth.predictions import PredictionSet
 
     cfg, _ = setup

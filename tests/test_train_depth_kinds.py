@@ -35,7 +35,7 @@ def test_training_refuses_a_split_that_mixes_planar_and_range_depth(tmp_path):
 
 def test_eval_refuses_to_convert_the_ground_truth_under_a_camera_aware_prediction(tmp_path):
     from orchardgen import dataset
-    from orchardgen.calib.data import check_depth_kinds
+    from orchardgen.depth.pairs import check_depth_kinds
 
     data = make_dataset(tmp_path / "fish", shards=(("t0", "val", "fish"),), fish=True)
     entries = dataset.open(data).select()

@@ -24,14 +24,15 @@ import math
 import numpy as np
 
 from orchardgen.calib import data as cdata
-from orchardgen.calib import provenance
-from orchardgen.calib.fit import (AVERAGING, CUT_NOTE, FitSpec, check_floor, fit_values, map_shards, rows_of,
-                                  split_entries)
-from orchardgen.depth import by_part, join
-from orchardgen.depth.metrics import RMSE
+from orchardgen.calib.fit import AVERAGING, CUT_NOTE, FitSpec, fit_values
+from orchardgen.dataset.select import rows_of, split_entries
+from orchardgen.depth import by_part, join, provenance
+from orchardgen.depth import pairs as dpairs
+from orchardgen.depth.metrics import RMSE, check_floor
 from orchardgen.lsq import Accumulator
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.parallel import Workers
 from orchardgen.vocab import LABELS
 
 PAPER_LAMBDAS = (0.0, 1e-5, 1e-4, 0.005, 0.05, 0.1, 0.25, 1.0, 2.0)
@@ -45,7 +46,7 @@ def box_depth_map(K, cam2world, box_to_world, size, height: int, width: int, len
     rays that do not point forward) or ``range`` (distance along the ray)."""
     from orchardgen import fisheye
 
-    if depth_kind not in cdata.DEPTH_KINDS:
+    if depth_kind not in dpairs.DEPTH_KINDS:
         raise ValueError(f"depth_kind must be planar or range, got {depth_kind!r}")
     if isinstance(lens, fisheye.FisheyeLens):
         if (lens.height, lens.width) != (height, width):
@@ -75,7 +76,7 @@ def box_depth_map(K, cam2world, box_to_world, size, height: int, width: int, len
     return out.astype(np.float32)
 
 
-def _box_pixels(f: cdata.FramePair, source: str):
+def _box_pixels(f: dpairs.FramePair, source: str):
     """(box mask, box depth) of a frame, or None when the frame has no box."""
     if f.box_to_world is None:
         return None
@@ -95,7 +96,7 @@ def _pass1(args):
     trunk, box, shots = Accumulator(), Accumulator(), {}
     frames = box_frames = 0
     left = 0
-    for f in cdata.iter_pairs(data_dir, ps, [entry], with_geometry=True, depth_kind=spec.depth_kind,
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], with_geometry=True, depth_kind=spec.depth_kind,
                               stage="anchor sweep"):
         if camera_sets and f.camera_set not in camera_sets:
             continue
@@ -151,13 +152,13 @@ def _pass2(args):
     out = {k: RMSE(spec.floor) for k in strat}
     cuts = {k: by_part.CutErrors(spec.floor) for k in strat}
     fallback = 0
-    for f in cdata.iter_pairs(data_dir, ps, [entry], depth_kind=spec.depth_kind, stage="anchor sweep",
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=spec.depth_kind, stage="anchor sweep",
                               with_parts=True):
         if camera_sets and f.camera_set not in camera_sets:
             continue
         cs = by_part.cut_samples(f)  # the visible spur cut points (None: no pruning ground truth)
         raw = None if cs is None else cs.values(f.pred)
-        m = cdata.scored_pixels(f, spec.mask)  # every one scored: invalid ones at the floor, counted
+        m = dpairs.scored_pixels(f, spec.mask)  # every one scored: invalid ones at the floor, counted
         scored = bool(m.any())
         if not scored and cs is None:
             continue
@@ -178,7 +179,14 @@ def _pass2(args):
 def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", lambdas=PAPER_LAMBDAS,
                  camera_sets=None, jobs: int = 1, val_split: str = "val", split_draw: dict | None = None) -> dict:
     """``camera_sets``: names, with position ranges (``cam[0:4]``); ``split_draw``: the trees re-drawn at
-    read time (:func:`orchardgen.calib.fit.split_entries`)."""
+    read time (:func:`orchardgen.dataset.select.split_entries`); ``jobs``: worker processes, one set for both
+    passes."""
+    with Workers(jobs) as pool:
+        return _anchor_sweep(data_dir, pred_name, spec, source, lambdas, camera_sets, pool, val_split, split_draw)
+
+
+def _anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str, lambdas, camera_sets, pool: Workers,
+                  val_split: str, split_draw: dict | None) -> dict:
     if source not in ("gt", "geometry"):
         raise InputError(f"--box-depth: must be gt or geometry, got {source!r}")
     check_floor(spec.floor)
@@ -193,11 +201,10 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
         raise InputError(f"{data_dir}: the anchor sweep needs train and validation shards"
                          + (f" in camera sets {', '.join(camera_sets)}" if camera_sets else ""))
     ps = PredictionSet(data_dir, pred_name)
-    depth = cdata.check_depth_kinds(data_dir, ps, train + val, spec.depth_kind, "anchor sweep")
+    depth = dpairs.check_depth_kinds(data_dir, ps, train + val, spec.depth_kind, "anchor sweep")
     cov = join.coverage(ps, train + val)
     cov.warn()
-    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], jobs,
-                    rows_of(train))
+    p1 = pool.map(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], rows_of(train))
     trunk = Accumulator.sum(p[0] for p in p1)
     box = Accumulator.sum(p[1] for p in p1)
     shots = {}
@@ -209,8 +216,7 @@ def anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str = "gt", la
     if box.w == 0:
         raise InputError(f"--pred {pred_name}: no train frame shows the box (use camera sets with box = true)")
     strat = strategies(trunk, box, shots, lambdas)
-    p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], jobs,
-                    rows_of(val))
+    p2 = pool.map(_pass2, [(str(data_dir), pred_name, e, spec, strat, camera_sets) for e in val], rows_of(val))
     res = {k: RMSE(spec.floor) for k in strat}
     cuts = {k: by_part.CutErrors(spec.floor) for k in strat}
     fallback = 0

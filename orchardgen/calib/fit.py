@@ -15,20 +15,21 @@ for analysis only, on each split, as the output says.
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from orchardgen import __version__
 from orchardgen.calib import data as cdata
-from orchardgen.calib import provenance
-from orchardgen.depth import by_part, join
-from orchardgen.depth.metrics import FLOOR_M, RMSE
+from orchardgen.dataset.select import entries_for, rows_of, seeded, split_entries
+from orchardgen.depth import by_part, join, provenance
+from orchardgen.depth import pairs as dpairs
+from orchardgen.depth.metrics import FLOOR_M, RMSE, check_floor
+from orchardgen.depth.pairs import pairs_of
 from orchardgen.lsq import Accumulator, dot
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.parallel import Workers
 
 PER_TREE_NOTE = ("per-tree fits use each tree's own ground truth: they cannot transfer to unseen trees and are"
                  " reported for analysis only")
@@ -47,7 +48,7 @@ class FitSpec:
     depth_kind: str | None = None  # None: planar pinhole frames only; planar / range: convert to it
 
 
-def fit_values(f: cdata.FramePair, spec: FitSpec, kind: str):
+def fit_values(f: dpairs.FramePair, spec: FitSpec, kind: str):
     """Preprocessed ``(x, y, gt_std, left_out)`` of one frame for the fit: ``left_out`` counts the pixels of
     the (eroded) mask with GT > 0 whose prediction, or its value in the fit space, is not finite (left out of
     the fit, counted); x and y are empty when no pixel is left to fit."""
@@ -62,42 +63,6 @@ def fit_values(f: cdata.FramePair, spec: FitSpec, kind: str):
     ok = np.isfinite(x) & np.isfinite(y)
     left += int(ok.size - np.count_nonzero(ok))
     return x[ok], y[ok], float(np.std(gt.astype(np.float64))), left
-
-
-_POOLS: dict[int, ProcessPoolExecutor] = {}
-
-
-def map_shards(fn, items, jobs: int, weights=None):
-    """``[fn(i) for i in items]``, over ``jobs`` processes when there is more than one item. The processes
-    (spawned: nothing is forked) are started once and kept for the passes that follow (a fit's two passes,
-    a sweep's train and validation passes), so that their start and imports are paid once per command; the
-    CLI stops them when its command ends (:func:`close_workers`).
-    ``weights`` (e.g. each shard's rows): the heaviest items are started first, so that no large shard is
-    left to one worker at the end; results (and the first error) come in the order of ``items``."""
-    if jobs <= 1 or len(items) <= 1:
-        return [fn(i) for i in items]
-    pool = _POOLS.get(jobs)
-    if pool is None:
-        pool = _POOLS[jobs] = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
-    order = range(len(items)) if weights is None else sorted(range(len(items)), key=lambda i: -weights[i])
-    try:
-        futures = {i: pool.submit(fn, items[i]) for i in order}
-        return [futures[i].result() for i in range(len(items))]
-    except BaseException:
-        _POOLS.pop(jobs, None)  # a worker that died (or an interrupt) leaves the pool unusable
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-
-
-def close_workers() -> None:
-    """Stop the processes :func:`map_shards` keeps (they also stop when this process exits)."""
-    while _POOLS:
-        _POOLS.popitem()[1].shutdown(wait=True)
-
-
-def rows_of(entries) -> list[int]:
-    """Each shard entry's rows: the :func:`map_shards` weights of a pass over those shards."""
-    return [int(e.get("rows") or 0) for e in entries]
 
 
 @dataclass
@@ -135,10 +100,10 @@ class ScoreMoments:
         return int(self.acc.w) + self.n_bad
 
 
-def score_moments(f: cdata.FramePair, spec: FitSpec, kind: str, with_values: bool = False):
+def score_moments(f: dpairs.FramePair, spec: FitSpec, kind: str, with_values: bool = False):
     """:class:`ScoreMoments` of one frame (None: no scored pixel); ``with_values``: also the (x, GT) of its
     finite-x pixels, ``(moments, x, g)``."""
-    idx, g = cdata.scored_index(f, spec.mask)  # the pixels and order of f.pred[m], f.gt[m]: the same sums
+    idx, g = dpairs.scored_index(f, spec.mask)  # the pixels and order of f.pred[m], f.gt[m]: the same sums
     if not idx.size:
         return (None, None, None) if with_values else None
     x, g = cdata.to_space(f.pred.reshape(-1)[idx], g, "depth", kind)
@@ -248,7 +213,7 @@ def _pass2(args):
     for f in pairs_of(data_dir, ps, entry, depth_kind=spec.depth_kind, stage="calibrate fit"):
         if only is not None and f.frame_id not in only:
             continue
-        m = cdata.scored_pixels(f, spec.mask)  # every one is scored: invalid ones at the floor, counted
+        m = dpairs.scored_pixels(f, spec.mask)  # every one is scored: invalid ones at the floor, counted
         if not m.any():
             continue
         pred, gt = f.pred[m], f.gt[m].astype(np.float64)
@@ -310,58 +275,23 @@ def _try_fit(acc: Accumulator):
         return None
 
 
-def entries_for(data_dir, splits=None):
-    from orchardgen.dataset import manifest
-
-    man = manifest.load(data_dir)
-    return [e for e in man["shards"] if splits is None or e["split"] in splits]
-
-
-def split_entries(data_dir, splits, split_draw: dict | None = None, camera_set=None) -> tuple[dict, dict]:
-    """``({split: shard entries}, record)`` of ``splits``: the manifest's split, or the trees re-drawn at read
-    time when ``split_draw`` holds a ``split_seed`` (with ``split_trees``, ``val_fraction``;
-    :func:`orchardgen.dataset.select.resolve_splits`, ``camera_set`` position ranges too). Each entry is a
-    copy labelled with the split it was selected for (``selected_as``, what :func:`pairs_of` gives its
-    frames); ``record`` (the draw) goes into the output."""
-    from orchardgen import dataset
-    from orchardgen.dataset.select import resolve_splits
-
-    d = {k: v for k, v in (split_draw or {}).items() if v is not None}
-    res = resolve_splits(dataset.open(data_dir), splits=tuple(dict.fromkeys(splits)), camera_set=camera_set, **d)
-    return {s: [{**e, "selected_as": s} for e in res.entries[s]] for s in res.entries}, res.record
-
-
-def seeded(split_draw: dict | None) -> bool:
-    """Whether ``split_draw`` re-draws the trees (a ``split_seed``)."""
-    return bool(split_draw) and split_draw.get("split_seed") is not None
-
-
-def pairs_of(data_dir, ps, entry: dict, **kw):
-    """:func:`orchardgen.calib.data.iter_pairs` of one entry, each frame's ``split`` the one the entry was
-    selected for (``selected_as``: a re-drawn split) or, without it, the shard's."""
-    label = entry.get("selected_as")
-    for f in cdata.iter_pairs(data_dir, ps, [entry], **kw):
-        if label is not None:
-            f.split = label
-        yield f
-
-
 def report(d: dict, key, prefix: str) -> dict:
     """``d[key]``'s :meth:`RMSE.report` (``prefix_rmse_per_image``, ``prefix_rmse_pooled``, ...), or the
     report of nothing scored."""
     return d[key].report(prefix) if key in d else RMSE.empty_report(prefix)
 
 
-def check_floor(floor: float) -> float:
-    if not (isinstance(floor, (int, float)) and math.isfinite(floor) and floor > 0):
-        raise InputError(f"--floor: must be a positive number of metres, got {floor!r}")
-    return float(floor)
-
-
 def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str = "val",
         rescore_pixels: bool = False, split_draw: dict | None = None) -> dict:
-    """Run both passes and return the calib.json document. ``rescore_pixels``: score every frame from its
-    pixels in a second read (the reference the moments of a depth-space fit are tested and timed against)."""
+    """Run both passes and return the calib.json document. ``jobs``: worker processes, one set for both passes.
+    ``rescore_pixels``: score every frame from its pixels in a second read (the reference the moments of a
+    depth-space fit are tested and timed against)."""
+    with Workers(jobs) as pool:
+        return _fit(data_dir, pred_name, spec, pool, val_split, rescore_pixels, split_draw)
+
+
+def _fit(data_dir, pred_name: str, spec: FitSpec, pool: Workers, val_split: str, rescore_pixels: bool,
+         split_draw: dict | None) -> dict:
     ps = PredictionSet(data_dir, pred_name)
     if spec.space not in cdata.SPACES:
         raise InputError(f"--space: must be depth or inverse, got {spec.space!r}")
@@ -374,10 +304,9 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
         entries = entries_for(data_dir)
     if not any(e.get("selected_as", e["split"]) == spec.train_split for e in entries):
         raise InputError(f"{data_dir}: no shards in the train split {spec.train_split!r}")
-    depth = cdata.check_depth_kinds(data_dir, ps, entries, spec.depth_kind, "calibrate fit")
+    depth = dpairs.check_depth_kinds(data_dir, ps, entries, spec.depth_kind, "calibrate fit")
     cov = join.coverage(ps, entries)  # `calibrate fit` warns from the document (frames.missing_prediction)
-    p1 = map_shards(_pass1, [(str(data_dir), pred_name, e, spec, val_split) for e in entries], jobs,
-                    rows_of(entries))
+    p1 = pool.map(_pass1, [(str(data_dir), pred_name, e, spec, val_split) for e in entries], rows_of(entries))
     glob = Accumulator.sum(p["global"] for p in p1)
     shots = _merge_dicts(p1, "per_shot")
     trees = _merge_dicts(p1, "per_tree")
@@ -401,10 +330,10 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
                 again[e["task_id"]] = ids
         redo = [(str(data_dir), pred_name, e, spec, fits, again[e["task_id"]]) for e in entries
                 if e["task_id"] in again]
-        p2 += map_shards(_pass2, redo, jobs, [len(r[-1]) for r in redo])
+        p2 += pool.map(_pass2, redo, [len(r[-1]) for r in redo])
     else:
-        p2 = map_shards(_pass2, [(str(data_dir), pred_name, e, spec, fits, None) for e in entries], jobs,
-                        rows_of(entries))
+        p2 = pool.map(_pass2, [(str(data_dir), pred_name, e, spec, fits, None) for e in entries],
+                      rows_of(entries))
     gl, ps_, psk, pt, un = (_merge_dicts(p2, k) for k in ("global", "per_shot", "per_shot_keys", "per_tree", "uncal"))
 
     tr, va = spec.train_split, val_split
@@ -454,7 +383,7 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
 def apply(data_dir, calib: dict, pred_name: str, out_name: str, granularity: str = "global", force: bool = False,
           where: str = "--calib") -> dict:
     """Write a new (metric) prediction set: the calibration applied to every frame of ``pred_name``, after
-    :func:`orchardgen.calib.provenance.check_provenance` (``force``: a mismatch is a warning). Pixels the fit
+    :func:`orchardgen.depth.provenance.check_provenance` (``force``: a mismatch is a warning). Pixels the fit
     maps to no positive depth are stored non-finite and counted (the manifest's ``calibration``); ``eval``
     scores them at the floor."""
     from orchardgen.depth.predictions import Writer

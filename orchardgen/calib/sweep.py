@@ -23,13 +23,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from orchardgen.calib import data as cdata
-from orchardgen.calib import provenance
-from orchardgen.calib.fit import AVERAGING, check_floor, map_shards, rows_of, split_entries
-from orchardgen.depth import join
-from orchardgen.depth.metrics import FLOOR_M, RMSE
+from orchardgen.calib.fit import AVERAGING
+from orchardgen.dataset.select import rows_of, split_entries
+from orchardgen.depth import join, provenance
+from orchardgen.depth import pairs as dpairs
+from orchardgen.depth.metrics import FLOOR_M, RMSE, check_floor
 from orchardgen.lsq import dot
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.parallel import Workers
 
 PAPER_WINSOR = ((0, 100), (1, 99), (2, 98), (3, 97), (5, 95), (10, 90))
 PAPER_EROSION = (0, 1, 2, 3, 5, 10)
@@ -116,7 +118,7 @@ def _monotone(p: np.ndarray, space: str, kind: str) -> bool:
     return bool(p.min() > 0 or p.max() < 0)
 
 
-def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
+def frame_grid_stats(f: dpairs.FramePair, mask: str, kind: str, grid: Grid):
     """(stats[E, W, S, 6], gt_std[E], left_out[E, S]) for one frame; rows of zeros where a combination has no
     pixel; ``left_out``: pixels of the fit region whose prediction (in the fit space, after any winsorisation)
     is not finite.
@@ -132,8 +134,8 @@ def frame_grid_stats(f: cdata.FramePair, mask: str, kind: str, grid: Grid):
     left = np.zeros((E, S), dtype=np.int64)
     qs = sorted({q for pair in grid.winsor for q in pair})
     pos = {q: i for i, q in enumerate(qs)}
-    labels_mask = np.ascontiguousarray(cdata.label_mask(f.labels, mask))
-    idx, gt0 = cdata.scored_index(f, mask)  # the pixels of labels_mask & (gt > 0), row-major
+    labels_mask = np.ascontiguousarray(dpairs.label_mask(f.labels, mask))
+    idx, gt0 = dpairs.scored_index(f, mask)  # the pixels of labels_mask & (gt > 0), row-major
     pred0 = f.pred.reshape(-1)[idx]
     fin0 = np.isfinite(pred0)
     keeps = cdata.eroded_at(labels_mask, grid.erosion, idx)
@@ -199,7 +201,7 @@ def _train_pass(args):
     data_dir, pred_name, entry, mask, grid, depth_kind = args
     ps = PredictionSet(data_dir, pred_name)
     stats, stds, lefts = [], [], []
-    for f in cdata.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="calibrate sweep"):
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="calibrate sweep"):
         s, sd, lo = frame_grid_stats(f, mask, ps.kind, grid)
         stats.append(s)
         stds.append(sd)
@@ -226,8 +228,8 @@ def _val_pass(args):
     unc = RMSE(floor)
     frames = 0
     by_space = {sp: np.flatnonzero(spaces == sp) for sp in cdata.SPACES}
-    for f in cdata.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="calibrate sweep"):
-        m = cdata.scored_pixels(f, mask)
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="calibrate sweep"):
+        m = dpairs.scored_pixels(f, mask)
         if not m.any():
             continue
         frames += 1
@@ -291,18 +293,25 @@ def _val_pass(args):
 def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jobs: int = 1,
           train_split: str = "train", val_split: str = "val", floor: float = FLOOR_M,
           depth_kind: str | None = None, split_draw: dict | None = None) -> dict:
-    """``split_draw``: the trees re-drawn at read time (:func:`orchardgen.calib.fit.split_entries`)."""
+    """``split_draw``: the trees re-drawn at read time (:func:`orchardgen.dataset.select.split_entries`);
+    ``jobs``: worker processes, one set for the train and validation passes."""
+    with Workers(jobs) as pool:
+        return _sweep(data_dir, pred_name, mask, grid, pool, train_split, val_split, floor, depth_kind, split_draw)
+
+
+def _sweep(data_dir, pred_name: str, mask: str, grid: Grid, pool: Workers, train_split: str, val_split: str,
+           floor: float, depth_kind: str | None, split_draw: dict | None) -> dict:
     ps = PredictionSet(data_dir, pred_name)
     check_floor(floor)
     by_split, draw = split_entries(data_dir, (train_split, val_split), split_draw)
     train, val = by_split[train_split], by_split[val_split]
     if not train or not val:
         raise InputError(f"{data_dir}: the sweep needs shards in both the {train_split!r} and {val_split!r} splits")
-    depth = cdata.check_depth_kinds(data_dir, ps, train + val, depth_kind, "calibrate sweep")
+    depth = dpairs.check_depth_kinds(data_dir, ps, train + val, depth_kind, "calibrate sweep")
     cov = join.coverage(ps, train + val)
     cov.warn()
-    parts = map_shards(_train_pass, [(str(data_dir), pred_name, e, mask, grid, depth_kind) for e in train], jobs,
-                       rows_of(train))
+    parts = pool.map(_train_pass, [(str(data_dir), pred_name, e, mask, grid, depth_kind) for e in train],
+                     rows_of(train))
     stats = np.array([s for p in parts for s in p[0]])  # (F, E, W, S, 6)
     stds = np.array([s for p in parts for s in p[1]])  # (F, E)
     lefts = np.array([s for p in parts for s in p[2]])  # (F, E, S)
@@ -336,8 +345,8 @@ def sweep(data_dir, pred_name: str, mask: str = "trunk", grid: Grid = Grid(), jo
     alphas = np.array([k[0] for k in keys], dtype=np.float64)
     betas = np.array([k[1] for k in keys], dtype=np.float64)
     spaces = np.array([k[2] for k in keys], dtype=object)
-    vparts = map_shards(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric",
-                                     depth_kind, floor) for e in val], jobs, rows_of(val))
+    vparts = pool.map(_val_pass, [(str(data_dir), pred_name, e, mask, alphas, betas, spaces, ps.kind == "metric",
+                                   depth_kind, floor) for e in val], rows_of(val))
     scores = [RMSE(floor) for _ in keys]
     unc = RMSE(floor)
     for part in vparts:

@@ -22,7 +22,7 @@ MAX_EROSION = 255
 
 
 def _draw(split_seed, split_trees, val_fraction) -> dict:
-    """The --split-seed options as :func:`orchardgen.calib.fit.split_entries` takes them."""
+    """The --split-seed options as :func:`orchardgen.dataset.select.split_entries` takes them."""
     return {"split_seed": split_seed, "split_trees": split_trees, "val_fraction": val_fraction}
 
 
@@ -356,7 +356,7 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
     """Base, fix β, fix α, per-shot α and the λ-merged sweep, scored on validation trunk pixels."""
     from orchardgen import atomic
     from orchardgen.calib.anchor import anchor_sweep, table3
-    from orchardgen.calib.provenance import check_provenance
+    from orchardgen.depth.provenance import check_provenance
 
     if Path(out).suffix.lower() == ".txt":
         raise InputError(f"--out: {out}: the summary goes beside it as .txt; name the JSON output *.json")
@@ -405,7 +405,7 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
 def eval_cmd(data, pred, against, mask, depth_range, floor, depth_kind, split, jobs, split_seed, split_trees,
              val_fraction, out, plots, by) -> None:
     """AbsRel, SqRel, RMSE, RMSE log, log10, SiLog, δ1–δ3, R²: pooled, per image, median-scaled."""
-    from orchardgen.calib.evaluate import evaluate, table, write_plots
+    from orchardgen.depth.evaluate import evaluate, table, write_plots
     from orchardgen.depth.predictions import set_dir
 
     from orchardgen import ids
@@ -425,7 +425,7 @@ def eval_cmd(data, pred, against, mask, depth_range, floor, depth_kind, split, j
     if by:
         from orchardgen.depth import by_part
 
-        from orchardgen.calib.fit import seeded, split_entries
+        from orchardgen.dataset.select import seeded, split_entries
 
         entries = split_entries(data, (split,), draw)[0][split] if seeded(draw) else None
         doc["pruning"] = by_part.score(data, pred, split, by, tuple(depth_range), floor, depth_kind, entries)

@@ -66,7 +66,7 @@ def _source(p, extra: dict) -> dict:
 
 def _run(data, name, p, split, per_frame, extra: dict, split_draw: dict | None = None) -> dict:
     from orchardgen import dataset
-    from orchardgen.calib.fit import split_entries
+    from orchardgen.dataset.select import split_entries
     from orchardgen.depth.predictions import Writer
 
     ds = dataset.open(data)

@@ -103,7 +103,7 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
     PredictionSet(data, pred)
     cfg.check()
     if cfg.calibration() is not None:  # checked before an old run is removed
-        from orchardgen.calib.provenance import check_provenance
+        from orchardgen.depth.provenance import check_provenance
 
         check_provenance(cfg.calib_doc(), data, pred, force, where=f"--calib: {cfg.calib}")
     if overwrite:
@@ -137,7 +137,7 @@ def predict_cmd(run_dir, data, name, split, score_at, force, split_seed, split_t
 
     cfg = run_config(run_dir)
     if cfg.calibration() is not None:
-        from orchardgen.calib.provenance import check_provenance
+        from orchardgen.depth.provenance import check_provenance
 
         check_provenance(cfg.calib_doc(), data, cfg.pred, force, where=f"--run: {run_dir}: calib {cfg.calib}")
     doc = predict(run_dir, data, name, split, score_at, _draw(split_seed, split_trees, val_fraction))
@@ -206,7 +206,7 @@ def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions
         "lr": ("--lr", lr), "width": ("--size", w), "height": ("--size", h), "dino": ("--dino", dino),
         "target": ("--mask", mask), "score_at": ("--score-at", score_at)})
     if base.calibration() is not None:  # checked before any run is trained or removed
-        from orchardgen.calib.provenance import check_provenance
+        from orchardgen.depth.provenance import check_provenance
 
         check_provenance(base.calib_doc(), data, pred, force, where=f"--calib: {base.calib}")
     fus = None

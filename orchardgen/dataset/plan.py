@@ -14,11 +14,10 @@ different plan already in the directory before it writes the trees and the plan.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
-import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from orchardgen import atomic, ids
 from orchardgen.dataset import fields
 from orchardgen.dataset import recipe as drecipes
 from orchardgen.errors import InputError
+from orchardgen.parallel import Workers
 from orchardgen.scene.job import cpu_threads
 from orchardgen.scene.shots import expand
 from orchardgen.trees import model
@@ -39,7 +39,6 @@ PLAN_SCHEMA = "orchardgen.plan/1"
 MAX_WORKERS = 8
 PARALLEL_TREES = 16
 PARALLEL_TASKS = 256
-_shared: dict = {}  # what forked workers read (the scene, camera sets and lenses), set before they start
 
 
 def workers(limit: int = MAX_WORKERS) -> int:
@@ -49,17 +48,11 @@ def workers(limit: int = MAX_WORKERS) -> int:
 
 
 def _ordered_map(fn, items: list, parallel: bool):
-    """``fn`` over ``items``, results (or the first exception) in order, as :func:`map` gives them; with
-    ``parallel`` and more than one CPU, in forked worker processes (:data:`_shared` is inherited)."""
-    n = workers()
-    if not parallel or n < 2 or len(items) < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        yield from map(fn, items)
-        return
-    pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork"))
-    try:
-        yield from pool.map(fn, items, chunksize=max(1, len(items) // (4 * n)))
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    """``fn`` over ``items``, results (or the first exception) in order, as :func:`map` gives them (lazily);
+    with ``parallel`` and more than one CPU, in forked worker processes, a few chunks of items each."""
+    n = workers() if parallel else 1
+    with Workers(n, start="fork") as pool:
+        yield from pool.imap(fn, items, chunksize=max(1, len(items) // (4 * n)))
 
 
 def _tree_text(source) -> tuple[str, str]:
@@ -132,20 +125,17 @@ def _task_cameras(scene, cs, seed: int, lenses) -> int:
     return len(jobs.cameras(scene, cs, seed, lenses))
 
 
-def _shared_task_cameras(item: tuple[str, int]) -> int:
-    """:func:`_task_cameras` of (camera set, seed) with the scene, sets and lenses of :data:`_shared`."""
+def _set_task_cameras(scene, sets: dict, lenses: dict, item: tuple[str, int]) -> int:
+    """:func:`_task_cameras` of (camera set, seed)."""
     cs, seed = item
-    return _task_cameras(_shared["scene"], _shared["sets"][cs], seed, _shared["lenses"][cs])
+    return _task_cameras(scene, sets[cs], seed, lenses[cs])
 
 
 def _frame_counts(scene, sets: dict, lenses: dict, items: list[tuple[str, int]]) -> list[int]:
     """Every task's cameras expanded and checked (:func:`_task_cameras`), in task order: the frame counts, or
     the first task's error. Many tasks are checked in worker processes."""
-    _shared.update(scene=scene, sets=sets, lenses=lenses)
-    try:
-        return list(_ordered_map(_shared_task_cameras, items, parallel=len(items) >= PARALLEL_TASKS))
-    finally:
-        _shared.clear()
+    return list(_ordered_map(functools.partial(_set_task_cameras, scene, sets, lenses), items,
+                             parallel=len(items) >= PARALLEL_TASKS))
 
 
 def resolve(recipe: drecipes.DatasetRecipe) -> tuple[dict, dict[str, str]]:

@@ -238,3 +238,33 @@ def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None
     return Splits(trees, entries, record)
 
 
+# ------------------------------------------------------------------------ shards of a split
+
+def rows_of(entries) -> list[int]:
+    """Each shard entry's rows: the weights of a pass over those shards (:meth:`orchardgen.parallel.Workers.map`)."""
+    return [int(e.get("rows") or 0) for e in entries]
+
+
+def entries_for(data_dir, splits=None):
+    from orchardgen.dataset import manifest
+
+    man = manifest.load(data_dir)
+    return [e for e in man["shards"] if splits is None or e["split"] in splits]
+
+
+def split_entries(data_dir, splits, split_draw: dict | None = None, camera_set=None) -> tuple[dict, dict]:
+    """``({split: shard entries}, record)`` of ``splits``: the manifest's split, or the trees re-drawn at read
+    time when ``split_draw`` holds a ``split_seed`` (with ``split_trees``, ``val_fraction``;
+    :func:`orchardgen.dataset.select.resolve_splits`, ``camera_set`` position ranges too). Each entry is a
+    copy labelled with the split it was selected for (``selected_as``, what
+    :func:`orchardgen.depth.pairs.pairs_of` gives its frames); ``record`` (the draw) goes into the output."""
+    from orchardgen import dataset
+
+    d = {k: v for k, v in (split_draw or {}).items() if v is not None}
+    res = resolve_splits(dataset.open(data_dir), splits=tuple(dict.fromkeys(splits)), camera_set=camera_set, **d)
+    return {s: [{**e, "selected_as": s} for e in res.entries[s]] for s in res.entries}, res.record
+
+
+def seeded(split_draw: dict | None) -> bool:
+    """Whether ``split_draw`` re-draws the trees (a ``split_seed``)."""
+    return bool(split_draw) and split_draw.get("split_seed") is not None

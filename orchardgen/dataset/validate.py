@@ -21,10 +21,9 @@ sidecar's and these checks): the build checks and stamps each shard when its tas
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pyarrow as pa
@@ -36,6 +35,7 @@ from orchardgen.dataset import manifest as manifests
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import shard as shards
 from orchardgen.errors import InputError
+from orchardgen.parallel import Workers
 
 #: What opening or reading a damaged Parquet file raises (a truncated file, no footer, a bad page checksum).
 PARQUET_ERRORS = (OSError, pa.ArrowException)
@@ -164,26 +164,16 @@ def validate(data_dir, sample_every: int = 1, manifest: dict | None = None, use_
     return problems
 
 
-_job: dict = {}  # (data, sample_every, use_stamps) for forked workers
-
-
-def _findings_of(e: dict) -> list:
-    return _shard_findings(_job["data"], e, _job["sample_every"], _job["use_stamps"])
-
-
 def _map_shards(data: Path, entries: list[dict], sample_every: int, use_stamps: bool):
     """:func:`_shard_findings` of each entry, in order (in forked worker processes when there are many)."""
-    n = plans.workers(MAX_WORKERS)
-    if n < 2 or len(entries) < PARALLEL_SHARDS or "fork" not in multiprocessing.get_all_start_methods():
-        yield from (_shard_findings(data, e, sample_every, use_stamps) for e in entries)
-        return
-    _job.update(data=data, sample_every=sample_every, use_stamps=use_stamps)
-    pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork"))
-    try:
-        yield from pool.map(_findings_of, entries, chunksize=max(1, min(32, len(entries) // (4 * n))))
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        _job.clear()
+    n = plans.workers(MAX_WORKERS) if len(entries) >= PARALLEL_SHARDS else 1
+    with Workers(n, start="fork") as pool:
+        yield from pool.imap(functools.partial(_findings_of, data, sample_every, use_stamps), entries,
+                             chunksize=max(1, min(32, len(entries) // (4 * n))))
+
+
+def _findings_of(data: Path, sample_every: int, use_stamps: bool, e: dict) -> list:
+    return _shard_findings(data, e, sample_every, use_stamps)
 
 
 def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = False) -> list:

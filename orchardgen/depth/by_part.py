@@ -87,7 +87,7 @@ class CutSamples:
 
 def cut_samples(f, depth_range=DEPTH_RANGE) -> CutSamples | None:
     """The :class:`CutSamples` of a decoded frame (``depth``, ``parts``, ``cam2world``, ``depth_kind``; a
-    :class:`orchardgen.calib.data.FramePair` too): the spurs' visible cut points whose pixel is inside the
+    :class:`orchardgen.depth.pairs.FramePair` too): the spurs' visible cut points whose pixel is inside the
     frame with a GT depth > 0 in ``depth_range``. None when the frame has no pruning ground truth (shards
     before ``orchardgen.shard/3``). Reads only the parts table and the GT at the cut pixels."""
     if isinstance(f, dict):

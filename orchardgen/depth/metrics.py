@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from orchardgen.errors import InputError
 from orchardgen.lsq import Accumulator, dot
 
 NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "silog", "silog100", "delta1", "delta2", "delta3", "r2")
@@ -34,6 +35,13 @@ _SUMS = ("n", "abs_rel", "sq_rel", "sq", "sq_log", "log10", "d", "d2", "delta1",
 
 
 FLOOR_M = 1e-3
+
+
+def check_floor(floor: float) -> float:
+    """``--floor`` (metres, the depth an invalid prediction is scored at) as a float, or a one-line error."""
+    if not (isinstance(floor, (int, float)) and math.isfinite(floor) and floor > 0):
+        raise InputError(f"--floor: must be a positive number of metres, got {floor!r}")
+    return float(floor)
 
 
 def clamp_scored(depth: np.ndarray, floor: float = FLOOR_M) -> tuple[np.ndarray, int]:

@@ -236,7 +236,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     saving ``latest/``: the summary says ``stopped = "sigterm"``. ``split_draw``: the trees re-drawn at read
     time (``split_seed``, ``split_trees``, ``val_fraction``: :func:`orchardgen.calib.fit.split_entries`),
     recorded in ``config.json`` and the summary (``split_draw``); a resumed run keeps its draw."""
-    from orchardgen.calib.fit import split_entries
+    from orchardgen.dataset.select import split_entries
 
     cfg.check()
     cfg.calibration()  # a bad calib.json is a one-line error before any work
@@ -426,7 +426,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
     score_at = score_at or cfg.score_at
     if score_at not in SCORE_AT:
         raise InputError(f"--score-at: must be one of {', '.join(SCORE_AT)}, got {score_at!r}")
-    from orchardgen.calib.fit import split_entries
+    from orchardgen.dataset.select import split_entries
 
     ds = dataset.open(data_dir)
     if not any(v is not None for v in (split_draw or {}).values()):

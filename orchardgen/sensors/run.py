@@ -7,7 +7,7 @@ zed2i``) reads the shards one at a time and writes ``DATA/predictions/<name>/`` 
 refiners take a sensor like any depth model. The perfect depth in the shards is untouched.
 
 * Values are planar depth in metres at the frame's resolution; **NaN marks a hole** (no measurement), which
-  the study scores at its floor and ``eval`` reports as coverage (:mod:`orchardgen.sensors.score`).
+  the study scores at its floor and ``eval`` reports as coverage (:mod:`orchardgen.depth.sensor_score`).
 * **Stereo** measures the left view of each rectified stereo pair (:mod:`orchardgen.sensors.stereo`); right
   and centre views, mono frames and rigs that are not rectified pinhole pairs have no measurement (they are
   the set's ``missing`` frames, and the manifest's ``sensor.skipped`` says why, with an example frame).

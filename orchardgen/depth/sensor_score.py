@@ -18,7 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from orchardgen import frames
+from orchardgen.dataset.select import rows_of
 from orchardgen.depth import metrics
+from orchardgen.depth import pairs as dpairs
+from orchardgen.parallel import Workers
 from orchardgen.vocab import TREE_KINDS
 
 CLASSES = TREE_KINDS
@@ -29,7 +32,6 @@ def is_sensor_set(pred_set) -> bool:
 
 
 def _pass(args):
-    from orchardgen.calib import data as cdata
     from orchardgen.depth.predictions import PredictionSet
 
     data_dir, name, entry, mask, lo, hi, floor, depth_kind, only = args
@@ -37,7 +39,7 @@ def _pass(args):
     rm = metrics.RMSE(floor)
     counts = {"pixels": 0, "measured": 0, "frames_without_measurement": 0,
               **{c: [0, 0] for c in CLASSES}}
-    for f in cdata.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="eval"):
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="eval"):
         if only is not None and f.frame_id not in only:
             continue
         scored = (f.gt > 0) & (f.gt >= lo) & (f.gt <= hi)
@@ -60,13 +62,12 @@ def _pass(args):
 
 
 def score(data_dir, pred_set, entries, mask: str, lo: float, hi: float, floor: float, depth_kind=None,
-          only: dict | None = None, jobs: int = 1) -> dict:
-    """The sensor block of ``eval`` (see the module docstring); ``only``: task id → frame ids to score."""
-    from orchardgen.calib.fit import map_shards, rows_of
-
-    parts = map_shards(_pass, [(str(data_dir), pred_set.name, e, mask, lo, hi, floor, depth_kind,
-                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs,
-                       rows_of(entries))
+          only: dict | None = None, pool: Workers | None = None) -> dict:
+    """The sensor block of ``eval`` (see the module docstring); ``only``: task id → frame ids to score;
+    ``pool``: the caller's worker processes (None: this process)."""
+    parts = (pool or Workers(1)).map(_pass, [(str(data_dir), pred_set.name, e, mask, lo, hi, floor, depth_kind,
+                                              None if only is None else only.get(e["task_id"], set()))
+                                             for e in entries], rows_of(entries))
     rm = metrics.RMSE(floor)
     tot = {"pixels": 0, "measured": 0, "frames_without_measurement": 0, **{c: [0, 0] for c in CLASSES}}
     for r, c in parts:

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from orchardgen.depth import by_part, join, metrics
-from orchardgen.calib import data as cdata
-from orchardgen.calib import provenance
-from orchardgen.calib.fit import check_floor, map_shards, rows_of, split_entries
+from orchardgen.dataset.select import rows_of, split_entries
+from orchardgen.depth import by_part, join, metrics, provenance, sensor_score
+from orchardgen.depth import pairs as dpairs
+from orchardgen.depth.metrics import check_floor
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.parallel import Workers
 
 SAMPLE_PER_FRAME = 2000
 SAMPLE_CAP = 400_000
@@ -30,12 +31,12 @@ def _pass(args):
     acc = metrics.MetricAccumulator(floor)
     cuts = by_part.CutErrors(floor)
     gs, prs = [], []
-    for f in cdata.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="eval", with_parts=True):
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=depth_kind, stage="eval", with_parts=True):
         if only is not None and f.frame_id not in only:
             continue
         cuts.add(by_part.cut_samples(f, (lo, hi)), lambda s: s.values(f.pred))  # visible spur cut points
         # Every masked GT pixel is scored: an invalid prediction at the floor, counted (never dropped).
-        m = cdata.label_mask(f.labels, mask) & (f.gt > 0) & (f.gt >= lo) & (f.gt <= hi)
+        m = dpairs.label_mask(f.labels, mask) & (f.gt > 0) & (f.gt >= lo) & (f.gt <= hi)
         if not m.any():
             continue
         p = f.pred[m].astype(np.float64)
@@ -59,10 +60,10 @@ def _metric_set(data_dir, name: str, option: str) -> PredictionSet:
     return ps
 
 
-def _score(data_dir, ps, entries, mask, lo, hi, floor, depth_kind, jobs, only=None):
-    parts = map_shards(_pass, [(str(data_dir), ps.name, e, mask, lo, hi, floor, depth_kind,
-                                None if only is None else only.get(e["task_id"], set())) for e in entries], jobs,
-                       rows_of(entries))
+def _score(data_dir, ps, entries, mask, lo, hi, floor, depth_kind, pool: Workers, only=None):
+    parts = pool.map(_pass, [(str(data_dir), ps.name, e, mask, lo, hi, floor, depth_kind,
+                              None if only is None else only.get(e["task_id"], set())) for e in entries],
+                     rows_of(entries))
     acc = metrics.MetricAccumulator(floor)
     for p in parts:
         acc.merge(p[0])
@@ -84,7 +85,13 @@ def evaluate(data_dir, pred_name: str, mask: str = "trunk", depth_range=(0.01, 2
     """Metrics of ``pred_name`` (and the plots' samples). ``against``: a second metric set; both are then
     scored on the frames they share only (``doc["against"]`` holds the second set's metrics, ``doc["shared"]``
     the frame counts). ``split_draw``: the trees re-drawn at read time, ``split`` then train or val
-    (:func:`orchardgen.calib.fit.split_entries`)."""
+    (:func:`orchardgen.dataset.select.split_entries`). ``jobs``: worker processes, one set for every pass."""
+    with Workers(jobs) as pool:
+        return _evaluate(data_dir, pred_name, mask, depth_range, split, pool, floor, depth_kind, against, split_draw)
+
+
+def _evaluate(data_dir, pred_name: str, mask: str, depth_range, split: str, pool: Workers, floor: float,
+              depth_kind: str | None, against: str | None, split_draw: dict | None) -> tuple[dict, dict]:
     ps = _metric_set(data_dir, pred_name, "--pred")
     other = _metric_set(data_dir, against, "--against") if against is not None else None
     if other is not None and other.name == ps.name:
@@ -97,9 +104,9 @@ def evaluate(data_dir, pred_name: str, mask: str = "trunk", depth_range=(0.01, 2
     if not entries:
         raise InputError(f"{data_dir}: no shards in split {split!r}")
     check_floor(floor)
-    depth = cdata.check_depth_kinds(data_dir, ps, entries, depth_kind, "eval")
+    depth = dpairs.check_depth_kinds(data_dir, ps, entries, depth_kind, "eval")
     if other is not None:
-        cdata.check_depth_kinds(data_dir, other, entries, depth_kind, "eval")
+        dpairs.check_depth_kinds(data_dir, other, entries, depth_kind, "eval")
     cov = join.coverage(ps, entries)
     cov.warn()
     only, shared = None, None
@@ -114,7 +121,7 @@ def evaluate(data_dir, pred_name: str, mask: str = "trunk", depth_range=(0.01, 2
         if not counts["frames_compared"]:
             raise InputError(f"--against: {ps.name} and {other.name} share no frame in split {split!r}")
         shared = {**counts, "note": f"both sets are scored on the {counts['frames_compared']} frames they share only"}
-    acc, parts = _score(data_dir, ps, entries, mask, lo, hi, floor, depth_kind, jobs, only)
+    acc, parts = _score(data_dir, ps, entries, mask, lo, hi, floor, depth_kind, pool, only)
     out = acc.result()
     if out["pixels"] == 0:
         raise InputError(f"--pred {pred_name}: no valid {mask} pixels in split {split!r} within {lo}–{hi} m")
@@ -125,15 +132,14 @@ def evaluate(data_dir, pred_name: str, mask: str = "trunk", depth_range=(0.01, 2
            "images": acc.images, **_cut_points(parts), "split_draw": draw,
            "provenance": provenance.record(data_dir, ps, mask=mask, depth_kind=depth["depth_kind"], floor_m=floor)}
     if other is not None:
-        oacc, oparts = _score(data_dir, other, entries, mask, lo, hi, floor, depth_kind, jobs, only)
+        oacc, oparts = _score(data_dir, other, entries, mask, lo, hi, floor, depth_kind, pool, only)
         doc["shared"] = shared
         doc["against"] = {"pred": other.name, **oacc.result(), "images": oacc.images, **_cut_points(oparts),
                           "provenance": provenance.record(data_dir, other, mask=mask,
                                                           depth_kind=depth["depth_kind"], floor_m=floor)}
-    from orchardgen.sensors import score as sensor_score  # a sensor's set: coverage, RMSE over measured pixels
-    for d, s in ((doc, ps), (doc.get("against"), other)):
+    for d, s in ((doc, ps), (doc.get("against"), other)):  # a sensor's set: coverage, RMSE over measured pixels
         if d is not None and sensor_score.is_sensor_set(s):
-            d["sensor"] = sensor_score.score(data_dir, s, entries, mask, lo, hi, floor, depth_kind, only, jobs)
+            d["sensor"] = sensor_score.score(data_dir, s, entries, mask, lo, hi, floor, depth_kind, only, pool)
     g = np.concatenate([p[1] for p in parts])
     pr = np.concatenate([p[2] for p in parts])
     step = max(1, len(g) // SAMPLE_CAP)
@@ -176,7 +182,6 @@ def table(doc: dict) -> str:
     for d in (doc, other):
         if d is not None and "cut_point_depth_error" in d:
             rows.append(f"{d['pred']}: cut points (visible spurs, {doc['split']}): {by_part.line(d['cut_point_depth_error'])}")
-    from orchardgen.sensors import score as sensor_score
     rows += [sensor_score.line(d["sensor"], d, d["floor_m"]) for d in (doc, other) if d is not None and "sensor" in d]
     return "\n".join(rows) + "\n"
 
