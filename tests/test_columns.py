@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from orchardgen import camera, dataset, fisheye, frames
+from orchardgen import camera, dataset, fisheye, frames, rectify, vocab
 from orchardgen.dataset import columns, manifest, shard
 from orchardgen.dataset.validate import validate
 from orchardgen.errors import InputError
@@ -149,6 +149,26 @@ def test_round_trip_frames_to_shard_to_decoded(tmp_path):
         got[0].nope
     assert ds.get(got[5]["frame_id"])["frame_id"] == got[5]["frame_id"]
     assert validate(d) == []
+
+
+def test_every_pixel_map_round_trips_through_the_exr_and_its_column(tmp_path):
+    """The per-pixel maps are one table (:data:`orchardgen.vocab.PIXEL_MAPS`): each goes into the frame's
+    ``.parts.exr`` (its channel), comes back in its dtype, fills its own shard column (raw little-endian) and
+    decodes to the same array; rectify resamples the same maps."""
+    rng = np.random.default_rng(3)
+    fid, rgb, depth, labels, meta = _frame(0, "t0", "t0.bark.box", "l", rng)
+    maps = {m.name: rng.integers(0, 50, (H, W)).astype(m.dtype) for m in vocab.PIXEL_MAPS}
+    frames.write(tmp_path, fid, rgb, depth, labels, meta, instances=maps)
+    back = frames.read(tmp_path, fid)
+    row = shard.frame_row(tmp_path, fid, "train")
+    for m in vocab.PIXEL_MAPS:
+        assert back[m.name].dtype == np.dtype(m.dtype) and np.array_equal(back[m.name], maps[m.name]), m.name
+        col = columns.BY_NAME[m.name]
+        assert col.doc == m.doc and col.since == m.since and np.frombuffer(row[m.name], m.raw).size == H * W
+        assert col.validate(row[m.name], row) == []
+        got = col.decode_cell(row[m.name], row)[m.name]
+        assert got.dtype == np.dtype(m.dtype) and np.array_equal(got, maps[m.name]), m.name
+    assert rectify.PIXEL_MAP_NAMES == tuple(m.name for m in vocab.PIXEL_MAPS)
 
 
 def test_rows_project_columns_by_stored_or_decoded_names(tmp_path):

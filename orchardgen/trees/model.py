@@ -234,7 +234,7 @@ def from_document(doc, path="<memory>") -> Tree:
         index_of[c["id"]] = i
         ids[i] = c["id"]
         if c["kind"] not in KINDS:
-            raise InputError(f"{path}: {at}.kind: must be one of trunk, branch, spur, got {_describe(c['kind'])}")
+            raise InputError(f"{path}: {at}.kind: must be one of {', '.join(KINDS)}, got {_describe(c['kind'])}")
         kind[i] = KINDS[c["kind"]]
         if not isinstance(c["part"], str):
             raise InputError(f"{path}: {at}.part: must be a string, got {_describe(c['part'])}")
