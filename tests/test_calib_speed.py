@@ -11,7 +11,7 @@ from orchardgen import dataset
 from orchardgen.calib import data as cdata, fit as cfit, sweep as sw
 from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import Writer
-from orchardgen import frames
+from orchardgen import frames, vocab
 from tests.test_columns import make_dataset
 
 
@@ -90,7 +90,7 @@ def test_wild_predictions_are_read_again(data, monkeypatch):
 def test_label_mask_is_frames_mask():
     rng = np.random.default_rng(0)
     labels = rng.integers(0, 256, (37, 53)).astype(np.uint8)
-    for name in frames.MASKS:
+    for name in vocab.MASKS:
         np.testing.assert_array_equal(dpairs.label_mask(labels, name), frames.mask(labels, name))
         np.testing.assert_array_equal(dpairs.label_mask(labels.astype(np.int32), name), frames.mask(labels, name))
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from orchardgen.errors import InputError
-from orchardgen.frames import LABELS
+from orchardgen.vocab import LABELS
 from orchardgen.scene import job as jobs
 from orchardgen.scene import protocol
 from orchardgen.scene import recipe as recipes

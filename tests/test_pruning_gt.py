@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from orchardgen import camera, frames
+from orchardgen import camera, frames, vocab
 from orchardgen.trees import model
 from orchardgen.trees import parts as pruning
 from tests.conftest import DATA, TINY, render_jobs
@@ -66,7 +66,7 @@ def pruning_render(tmp_path_factory):
         blocked["meta"].update(frame_id=blocked["frame_id"], view="b", box_present=True, box_size=[BLOCKER] * 3)
         blocked["box_to_world"] = pose.tolist()
         job["frames"].append(blocked)
-        job["box"] = {"size": [BLOCKER] * 3, "class_id": frames.LABELS["box"]}
+        job["box"] = {"size": [BLOCKER] * 3, "class_id": vocab.LABELS["box"]}
         info.update(part_id=p + 1, clear=fr["frame_id"], blocked=blocked["frame_id"])
         return job
 
@@ -171,13 +171,13 @@ def test_an_occluded_cut_point_is_flagged_invisible(pruning_render):
     assert pc["kind"] == "spur" and pc["cut_visible"], pc  # seen without the blocker
     assert pb["cut_point_px"] == pc["cut_point_px"] and not pb["cut_visible"]  # same camera, box in front
     u, v = (int(np.floor(x + 0.5)) for x in pb["cut_point_px"])
-    assert blocked["labels"][v, u] == frames.LABELS["box"] and blocked["part_ids"][v, u] == 0
+    assert blocked["labels"][v, u] == vocab.LABELS["box"] and blocked["part_ids"][v, u] == 0
     assert blocked["depth"][v, u] < pb["cut_point_depth"] * 0.5
     # The other cut points keep their visibility unless the box hides them too.
     for a, b in zip(clear["parts"], blocked["parts"]):
         if a["cut_visible"] and not b["cut_visible"]:
             u, v = (int(np.floor(x + 0.5)) for x in b["cut_point_px"])
-            assert blocked["labels"][v, u] == frames.LABELS["box"]
+            assert blocked["labels"][v, u] == vocab.LABELS["box"]
 
 
 # ----------------------------------------------------------------------------- shards, export, eval, previews

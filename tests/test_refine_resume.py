@@ -226,7 +226,7 @@ def _expected(ref, inputs, score_at):
 
     from orchardgen import dataset
     from orchardgen.depth.metrics import FLOOR_M
-    from orchardgen.frames import MASKS
+    from orchardgen.vocab import MASKS
 
     ds = dataset.open(ref)
     per, sq, n, bad = [], 0.0, 0, 0

@@ -5,7 +5,7 @@ Each scene is rendered once per test session (one Blender process per scene)."""
 import numpy as np
 import pytest
 
-from orchardgen import camera, frames
+from orchardgen import camera, frames, vocab
 from orchardgen.trees import model
 from tests.conftest import DATA, TINY, render_jobs
 
@@ -127,7 +127,7 @@ def test_tree_pixels_lie_on_their_cylinders(tree_frames):
 def test_tree_mask_is_exactly_trunk_branch_spur(tree_frames):
     for f in tree_frames.values():
         labels = f["labels"]
-        assert set(np.unique(labels)) <= set(frames.LABELS.values())
+        assert set(np.unique(labels)) <= set(vocab.LABELS.values())
         assert np.array_equal(frames.mask(labels, "tree"), (labels == 1) | (labels == 2) | (labels == 3))
         # No depth where nothing was hit, and depth everywhere something was.
         assert np.array_equal(f["depth"] > 0, labels > 0)

@@ -231,7 +231,7 @@ def one_thread():
 def test_rendered_sequence_gt_depth_and_poses_explain_the_tree(seq):
     """The pose convention end to end: two consecutive renders, the rendered depth and cam2world poses."""
     from orchardgen import dataset
-    from orchardgen.frames import MASKS
+    from orchardgen.vocab import MASKS
 
     ds = dataset.open(seq)
     frames = sorted(ds.rows(ds.select(split="train")[0]), key=lambda f: f["shot"])

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from orchardgen import frames
+from orchardgen import frames, vocab
 from orchardgen.sensors import presets, stereo
 from tests.conftest import DATA, render_jobs
 
@@ -56,7 +56,7 @@ def wall_pairs(tmp_path_factory):
         job["objects"] = []  # no tree
         job["bark"] = {"name": "wall_noise", "textures": {"color": str(tex / "wall_color.png"),
                                                            "normal": str(tex / "wall_normal.png")}}
-        job["box"] = {"size": [0.4, 0.004, 0.3], "class_id": frames.LABELS["ground"], "material": "bark"}
+        job["box"] = {"size": [0.4, 0.004, 0.3], "class_id": vocab.LABELS["ground"], "material": "bark"}
         for fr in job["frames"]:
             fr["box_to_world"] = wall.tolist()
         return job

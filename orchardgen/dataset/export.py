@@ -23,7 +23,7 @@ import numpy as np
 
 from orchardgen import atomic, frames, ids
 from orchardgen.errors import InputError
-from orchardgen.vocab import KIND_LABELS
+from orchardgen.vocab import KIND_LABELS, PIXEL_MAP_NAMES
 
 FORMATS = ("files", "coco")
 CATEGORIES = [{"id": i, "name": k} for k, i in KIND_LABELS.items()]
@@ -40,7 +40,7 @@ def export_files(data_dir, out, split=None, tree=None, camera_set=None) -> int:
         meta = dict(f["meta"])
         instances = None
         if f.get("part_ids") is not None:
-            instances = {k: f[k] for k in frames.INSTANCE_CHANNELS}
+            instances = {k: f[k] for k in PIXEL_MAP_NAMES}
             meta["parts"] = f.get("parts")
         frames.write(out, f["frame_id"], f["rgb"], f["depth"], f["labels"], meta, instances=instances)
         n += 1
