@@ -285,8 +285,8 @@ def main():
             print(f"  calibrate fit scoring from pixels in a second read (the earlier way) {t_two:6.2f} s: one decode"
                   f" per frame is {t_two / t_fit:.2f}x faster")
             print(f"  calibrate fit --jobs 2 {t_jobs:6.2f} s = {t_fit / t_jobs:.2f}x one process ({len(entries_for(data))}"
-                  " shards; the workers start once per process and are kept, so the fastest run leaves out their"
-                  " start: the fresh-process lines below include it)")
+                  " shards; each fit starts its own workers for its two passes and stops them when it returns:"
+                  " their start is included, as in the fresh-process lines below)")
             pairs = []  # fit and sweep one after the other, so that both see the same phase of a shared machine
             for _ in range(2 * max(1, args.repeat)):
                 c0 = time.process_time()
