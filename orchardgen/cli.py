@@ -15,12 +15,13 @@ import click
 
 from orchardgen import __version__
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_INPUT
 
 
 class _InputFailure(click.ClickException):
     """An :class:`InputError` surfaced by the CLI: one line on stderr, exit status 2."""
 
-    exit_code = 2
+    exit_code = EXIT_INPUT
 
     def show(self, file=None) -> None:
         click.echo(f"orchardgen: error: {self.message}", err=True)
@@ -68,12 +69,6 @@ class _Group(click.Group):
             if ctx.meta.get("orchardgen.verbose"):
                 traceback.print_exception(exc, file=sys.stderr)
             raise _InputFailure(message) from None
-        finally:
-            # The worker processes a calibration command kept for its passes end with the command (a study
-            # runs its commands in one process).
-            calib_fit = sys.modules.get("orchardgen.calib.fit")
-            if calib_fit is not None:
-                calib_fit.close_workers()
 
 
 class _EchoHandler(logging.Handler):

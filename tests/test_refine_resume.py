@@ -128,9 +128,9 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
 
 def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tmp_path):
     from orchardgen.commands.refine import EXIT_RESUMABLE
-    from orchardgen.train import checkpoint
+    from orchardgen import vocab
 
-    assert EXIT_RESUMABLE == checkpoint.EXIT_RESUMABLE == 75
+    assert EXIT_RESUMABLE == vocab.EXIT_RESUMABLE == 75
     cfg, base = setup
     run = tmp_path / "termed"
     proc = start(ref, cfg, run)
@@ -226,7 +226,7 @@ def _expected(ref, inputs, score_at):
 
     from orchardgen import dataset
     from orchardgen.depth.metrics import FLOOR_M
-    from orchardgen.frames import MASKS
+    from orchardgen.vocab import MASKS
 
     ds = dataset.open(ref)
     per, sq, n, bad = [], 0.0, 0, 0
@@ -301,7 +301,7 @@ def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, 
 
 
 def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
-    from orchardgen.calib import provenance
+    from orchardgen.depth import provenance
     from orchardgen.depth.predictions import PredictionSet
 
     cfg, _ = setup

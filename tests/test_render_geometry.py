@@ -5,7 +5,7 @@ Each scene is rendered once per test session (one Blender process per scene)."""
 import numpy as np
 import pytest
 
-from orchardgen import camera, frames
+from orchardgen import camera, frames, vocab
 from orchardgen.trees import model
 from tests.conftest import DATA, TINY, render_jobs
 
@@ -78,13 +78,13 @@ def test_sphere_centroid_matches_projection(sphere_frames):
         r = np.linalg.norm(pts - SPHERE["center"], axis=1)
         assert np.median(np.abs(r - SPHERE["radius"])) < 5e-4
     assert seen == {"portrait", "landscape"}
-    shifts = {tuple(f["meta"]["lens"][k] for k in ("shift_x", "shift_y")) for f in sphere_frames.values()}
+    shifts = {tuple(f["meta"]["camera_params"][k] for k in ("shift_x", "shift_y")) for f in sphere_frames.values()}
     assert len(shifts) == 3  # none, and two different principal-point shifts
 
 
 def test_k_is_derived_from_the_camera(sphere_frames):
     for f in sphere_frames.values():
-        lens = camera.Lens(**f["meta"]["lens"])
+        lens = camera.Lens(**f["meta"]["camera_params"])
         assert np.allclose(f["K"], camera.intrinsics(lens))
         assert camera.is_rigid(f["cam2world"])
         if lens.shift_x == 0 and lens.shift_y == 0:
@@ -127,7 +127,7 @@ def test_tree_pixels_lie_on_their_cylinders(tree_frames):
 def test_tree_mask_is_exactly_trunk_branch_spur(tree_frames):
     for f in tree_frames.values():
         labels = f["labels"]
-        assert set(np.unique(labels)) <= set(frames.LABELS.values())
+        assert set(np.unique(labels)) <= set(vocab.LABELS.values())
         assert np.array_equal(frames.mask(labels, "tree"), (labels == 1) | (labels == 2) | (labels == 3))
         # No depth where nothing was hit, and depth everywhere something was.
         assert np.array_equal(f["depth"] > 0, labels > 0)

@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from orchardgen.errors import InputError
+from orchardgen.vocab import EXIT_FAILED, RENDER_DEVICES
 
 log = logging.getLogger("orchardgen.dataset")
 
@@ -22,25 +23,13 @@ def group() -> None:
 
 def _estimate(plan: dict, data_dir: Path) -> dict:
     """Time a short render of the plan's first task (2 frames) and scale it to the whole plan."""
-    from dataclasses import replace
-
-    from orchardgen.dataset import plan as plans
+    from orchardgen.dataset.build import task_job
     from orchardgen.scene import job as jobs
-    from orchardgen.scene import recipe as scene_recipes
     from orchardgen.scene.run import run_job
-    from orchardgen.trees import model
 
-    task = plan["tasks"][0]
-    scene = scene_recipes.load(plan["scene"]["path"])
-    cs = scene.camera_sets[task["camera_set"]]
-    if plan["render"].get("resolution"):
-        cs = replace(cs, resolution=tuple(plan["render"]["resolution"]))
-    tree_path = plans.tree_path(data_dir, task)
     threads = jobs.cpu_threads()
     with tempfile.TemporaryDirectory(prefix=".estimate-", dir=data_dir) as tmp:
-        job = jobs.build(scene, model.load(tree_path), tree_path, cs, out_dir=tmp, seed=task["seed"],
-                         samples=plan["render"]["samples"], gt_only=plan["render"]["gt_only"],
-                         material=task["material"], denoise=plan["render"]["denoise"], threads=threads)
+        job = task_job(data_dir, plan, plan["tasks"][0], tmp, threads)
         job = job.updated(frames=job.frames[:2])
         res = run_job(job, Path(tmp) / ".job.json")
     per_frame = sum(f["frame_s"] for f in res["frames"]) / len(res["frames"])
@@ -106,7 +95,7 @@ def _default_task_index(task_index):
 @click.option("--jobs", "jobs_n", type=click.IntRange(min=1), default=1, show_default=True,
               help="Local render processes at once (threads are shared between them).")
 @click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
+@click.option("--device", type=click.Choice(RENDER_DEVICES),
               help="Cycles device (default: the scene recipe's).")
 @click.option("--gpu-mode", type=click.Choice(["per-task", "all"]), default="per-task", show_default=True,
               help="With several GPUs: one GPU per local job (CUDA_VISIBLE_DEVICES), or all GPUs for each job.")
@@ -138,7 +127,7 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
         click.echo(f"{out}: every task is done but the dataset does not validate ({len(r['problems'])} problem(s));"
                    " dataset.json not written", err=True)
     if r["failed"] or r["failed_before"] or r["problems"]:  # a requeued job must not report success
-        raise SystemExit(1)
+        raise SystemExit(EXIT_FAILED)
 
 
 @group.command("submit")
@@ -189,7 +178,7 @@ def submit_cmd(recipe, out, executor, array_size, partition, cpus, gpus, time_mi
                 click.echo(f"  {j.job_id}: failed: {str(exc).splitlines()[-1] if str(exc) else exc!r}", err=True)
                 failed += 1
         if failed:
-            raise SystemExit(1)
+            raise SystemExit(EXIT_FAILED)
 
 
 @group.command("status")
@@ -223,7 +212,7 @@ def finalize_cmd(data) -> None:
         for p in exc.problems:
             click.echo(f"INVALID {p}")
         click.echo(str(exc), err=True)
-        raise SystemExit(1) from None
+        raise SystemExit(EXIT_FAILED) from None
     click.echo(f"wrote {Path(data) / 'dataset.json'}: {doc['totals']['shards']} shards, {doc['totals']['frames']} frames")
 
 
@@ -240,7 +229,7 @@ def validate_cmd(data, sample_every) -> None:
         for p in problems:
             click.echo(f"INVALID {p}")
         click.echo(f"{data}: {len(problems)} problem(s)", err=True)
-        raise SystemExit(1)
+        raise SystemExit(EXIT_FAILED)
     click.echo(f"{data}: valid")
 
 

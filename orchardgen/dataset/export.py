@@ -21,6 +21,7 @@ from pathlib import Path
 
 from orchardgen.errors import InputError
 
+
 FORMATS = ("files", "hf", "webdataset", "coco")
 #: Hugging Face's split names for orchardgen's (others are kept as they are).
 HF_SPLITS = {"train": "train", "val": "validation", "validation": "validation", "test": "test"}

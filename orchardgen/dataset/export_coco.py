@@ -28,8 +28,9 @@ import numpy as np
 from orchardgen import atomic, ids
 from orchardgen import frames as frames_mod
 from orchardgen.errors import InputError
+from orchardgen.vocab import KIND_LABELS
 
-CATEGORIES = [{"id": 1, "name": "trunk"}, {"id": 2, "name": "branch"}, {"id": 3, "name": "spur"}]
+CATEGORIES = [{"id": i, "name": k} for k, i in KIND_LABELS.items()]
 CATEGORY_OF_KIND = {c["name"]: c["id"] for c in CATEGORIES}
 
 

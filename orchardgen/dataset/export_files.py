@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from orchardgen import vocab
 from orchardgen import frames as frames_mod
 from orchardgen import ids
 from orchardgen.dataset.export import put
@@ -121,7 +122,7 @@ def write_files(ds, frames, out: Path, depth_format: str = "tiff") -> dict:
              "png16": {"dtype": "uint16", "unit": "mm", "scale": PNG16_SCALE},
              "exr": {"dtype": "float32", "unit": "m", "scale": 1.0, "channel": "Y"}}[depth_format]
     doc = {"schema": SCHEMA, "dataset": ds.manifest.get("name"), "conventions": frames_mod.CONVENTIONS,
-           "label_ids": frames_mod.LABELS, "depth_format": {"format": depth_format, **depth,
+           "label_ids": vocab.LABELS, "depth_format": {"format": depth_format, **depth,
                                                             "no_surface": 0},
            "box_size_m": ds.manifest.get("box_size_m"), "frames": index}
     put(out / "index.json", (json.dumps(doc, indent=1) + "\n").encode())

@@ -26,6 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from orchardgen import vocab
 from orchardgen import __version__
 from orchardgen import frames as frames_mod
 from orchardgen.dataset.export import hf_split
@@ -348,7 +349,7 @@ def card(ds, info: list[dict]) -> str:
     for k, v in frames_mod.CONVENTIONS.items():
         if k != "labels":
             lines.append(f"- **{k}**: {v}")
-    lines += ["- **labels**: " + ", ".join(f"{i} {n}" for n, i in frames_mod.LABELS.items())
+    lines += ["- **labels**: " + ", ".join(f"{i} {n}" for n, i in vocab.LABELS.items())
               + "; tree mask = 1 ∪ 2 ∪ 3",
               "- Depth and labels come from one sample through each pixel centre (not anti-aliased), so they line up.",
               "", "## How it was made", "",

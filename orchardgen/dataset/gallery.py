@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from orchardgen import vocab
 from orchardgen import atomic, ids
 from orchardgen import frames as frames_mod
 from orchardgen.preview import (HOLE_COLOUR, LABEL_COLOURS, depth_colour, depth_ramp, depth_ticks, instances_panel,
@@ -126,7 +127,7 @@ def _page(ds, sections, toc, lo, hi, n) -> str:
     ticks = "".join(f'<span style="left:{100 * pos:.2f}%">{v:g}</span>' for v, pos in depth_ticks(lo, hi))
     swatches = "".join(
         f'<li><i style="background:#{"".join(f"{int(c):02x}" for c in LABEL_COLOURS[i])}"></i>{html.escape(name)}</li>'
-        for name, i in frames_mod.LABELS.items() if i > 0)
+        for name, i in vocab.LABELS.items() if i > 0)
     contents = "".join(
         f"<li><b>{html.escape(split)}</b><ul>" + "".join(
             f"<li>{html.escape(tree)}: " + ", ".join(f'<a href="#{html.escape(sid)}">{html.escape(label)}</a>'

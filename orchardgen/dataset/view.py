@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchardgen import frames as frames_mod
+from orchardgen import vocab
 from orchardgen.errors import InputError
 from orchardgen.preview import LABEL_COLOURS
 
@@ -61,7 +61,7 @@ def capsules(tree) -> dict[str, dict]:
 
 def _annotations(rr):
     infos = [rr.AnnotationInfo(id=i, label=name, color=tuple(int(c) for c in LABEL_COLOURS[i]))
-             for name, i in frames_mod.LABELS.items()]
+             for name, i in vocab.LABELS.items()]
     return rr.AnnotationContext(infos)
 
 

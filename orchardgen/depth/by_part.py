@@ -27,12 +27,13 @@ import numpy as np
 
 from orchardgen.depth import metrics
 from orchardgen.lsq import dot
+from orchardgen.vocab import KIND_LABELS
 
 #: Diameter bin edges in millimetres: < 5, 5–10, 10–20, > 20 mm.
 DIAMETER_BINS_MM = (5.0, 10.0, 20.0)
 #: GT depth range of the pixels scored (metres), as ``eval --range`` by default.
 DEPTH_RANGE = (0.01, 20.0)
-CLASSES = {"trunk": 1, "branch": 2, "spur": 3}
+CLASSES = KIND_LABELS
 BY = ("part", "diameter")
 #: What the scorer reads of each frame.
 COLUMNS = ("depth", "labels", "part_ids", "radius", "parts", "cam2world", "depth_kind")
@@ -86,7 +87,7 @@ class CutSamples:
 
 def cut_samples(f, depth_range=DEPTH_RANGE) -> CutSamples | None:
     """The :class:`CutSamples` of a decoded frame (``depth``, ``parts``, ``cam2world``, ``depth_kind``; a
-    :class:`orchardgen.calib.data.FramePair` too): the spurs' visible cut points whose pixel is inside the
+    :class:`orchardgen.depth.pairs.FramePair` too): the spurs' visible cut points whose pixel is inside the
     frame with a GT depth > 0 in ``depth_range``. None when the frame has no pruning ground truth (shards
     before ``orchardgen.shard/3``). Reads only the parts table and the GT at the cut pixels."""
     if isinstance(f, dict):

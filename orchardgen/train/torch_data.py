@@ -11,7 +11,7 @@ Each sample is a dict of tensors at the frame's full resolution:
 
 * ``image``  (3, H, W) float32 sRGB in [0, 1]
 * ``depth``  (H, W) float32 metres (planar z for pinhole frames; 0 = no surface)
-* ``labels`` (H, W) int64 class ids (:data:`orchardgen.frames.LABELS`)
+* ``labels`` (H, W) int64 class ids (:data:`orchardgen.vocab.LABELS`)
 * ``K`` (3, 3) and ``cam2world`` (4, 4) float64 (OpenCV pixel-centre convention and camera frame)
 * ``part_ids`` (int64) and ``radius`` (float32) (H, W), where the dataset has the pruning ground truth
 * ``frame_id``, ``tree_id``, ``camera_set``, ``view`` (strings), ``shot`` (int)
