@@ -94,10 +94,10 @@ def write_sidecar(root: Path, entry: dict, frame_ids=None) -> None:
 
 
 def _readme_columns() -> tuple[str, list[tuple[str, str]]]:
-    text = (ROOT / "README.md").read_text()
-    m = re.search(r"^### Shard format \(`([^`]+)`\)\n[^#]*?^\| column \| type \| content \|\n\|[-|]+\|\n((?:\|.*\n)+)",
+    text = (ROOT / "docs" / "datasets.md").read_text()
+    m = re.search(r"^## Shard format \(`([^`]+)`\)\n[^#]*?^\| column \| type \| content \|\n\|[-|]+\|\n((?:\|.*\n)+)",
                   text, re.M)
-    assert m, "README.md: no '| column | type | content |' table under '### Shard format'"
+    assert m, "docs/datasets.md: no '| column | type | content |' table under '## Shard format'"
     out = []
     for line in m.group(2).splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -109,7 +109,7 @@ def _readme_columns() -> tuple[str, list[tuple[str, str]]]:
 def test_readme_shard_table_matches_the_column_table():
     schema, rows = _readme_columns()
     want = [(c.name, columns.type_name(c.type)) for c in columns.COLUMNS]
-    assert rows == want, "README.md's shard column table differs from orchardgen/dataset/columns.py:COLUMNS"
+    assert rows == want, "docs/datasets.md's shard column table differs from orchardgen/dataset/columns.py:COLUMNS"
     assert schema == shard.SHARD_SCHEMA
 
 

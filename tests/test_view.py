@@ -94,7 +94,7 @@ def test_bad_output_and_selection_are_one_line(ref, tmp_path, cli):
 def test_spawn_starts_the_viewer_on_the_file_or_says_there_is_none(ref, tmp_path, cli, monkeypatch):
     import subprocess
 
-    from orchardgen.dataset import view
+    from orchardgen import view
 
     started = []
 

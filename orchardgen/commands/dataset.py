@@ -335,7 +335,7 @@ def rectify_cmd(data, out, fov_deg, width, height, split) -> None:
 def view_cmd(data, out, split, tree, camera_set, max_frames, pred, spawn) -> None:
     """A Rerun recording of the frames: RGB, depth, labels, the camera (pinhole and pose) and the tree's cylinders in
     3-D, optionally a prediction set beside the depth; `rerun OUT.rrd` opens it."""
-    from orchardgen.dataset.view import write_recording
+    from orchardgen.view import write_recording
 
     res = write_recording(data, out, split=split, tree=tree, camera_set=camera_set, max_frames=max_frames, pred=pred,
                           spawn=spawn)
