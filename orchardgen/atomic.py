@@ -103,3 +103,95 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Atomically write UTF-8 ``text`` to ``path``."""
     write_bytes(path, text.encode("utf-8"))
+
+
+# ------------------------------------------------------------------------------------------- JSON
+
+def _non_finite(obj, where: str = "") -> tuple[str, float] | None:
+    """The first non-finite number in ``obj`` (its dotted field and value), or None."""
+    import math
+
+    if isinstance(obj, float) or (hasattr(obj, "dtype") and getattr(obj, "shape", None) == ()):
+        try:
+            v = float(obj)
+        except (TypeError, ValueError):
+            return None
+        return None if math.isfinite(v) else (where or "(the document)", v)
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            hit = _non_finite(v, f"{where}.{k}" if where else str(k))
+            if hit:
+                return hit
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            hit = _non_finite(v, f"{where}[{i}]")
+            if hit:
+                return hit
+    return None
+
+
+def dumps(obj, where, **kw) -> str:
+    """``json.dumps(obj, **kw)`` refusing NaN and infinities (JSON has neither: Python writes ``NaN``, which
+    other readers refuse): an :class:`~orchardgen.errors.InputError` ``<where>: <field>: must be a finite
+    number, got nan`` instead. numpy scalars are written as the Python numbers they hold."""
+    import json
+
+    from orchardgen.errors import InputError
+
+    def default(o):
+        if hasattr(o, "item") and getattr(o, "shape", None) == ():
+            return o.item()
+        if hasattr(o, "tolist"):
+            return o.tolist()
+        raise TypeError(f"Object of type {type(o).__name__} is not JSON serializable")
+
+    try:
+        return json.dumps(obj, allow_nan=False, default=kw.pop("default", default), **kw)
+    except ValueError:
+        hit = _non_finite(obj)
+        field, value = hit if hit else ("(the document)", float("nan"))
+        raise InputError(f"{where}: {field}: must be a finite number, got {value}") from None
+
+
+def write_json(path: str | os.PathLike, obj, indent: int | None = 1, sort_keys: bool = False) -> None:
+    """Atomically write ``obj`` as JSON (and a newline) to ``path``; non-finite numbers are refused naming the
+    file and the field (:func:`dumps`), before anything is written."""
+    write_text(path, dumps(obj, path, indent=indent, sort_keys=sort_keys) + "\n")
+
+
+# ----------------------------------------------------------------------------- what killed writes leave
+
+def temp_target(p: str | os.PathLike) -> str | None:
+    """The file name a temp file of :func:`atomic_path` was made for (``.<name>.<random>.tmp`` → ``<name>``),
+    or None for any other file."""
+    name = Path(p).name
+    if not (name.startswith(".") and name.endswith(".tmp")):
+        return None
+    parts = name[1:-len(".tmp")].rsplit(".", 1)
+    return parts[0] or None if len(parts) == 2 and parts[1] else None
+
+
+@contextlib.contextmanager
+def dir_lock(path: str | os.PathLike, wait: bool = True) -> Iterator[bool]:
+    """An exclusive flock on the file ``path`` (made if missing; released by the OS if the process dies).
+    Yields True when held; with ``wait=False`` yields False at once when another process holds it."""
+    import fcntl
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(p, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        yield True
+    finally:
+        os.close(fd)
+
+
+def stray_temps(root: str | os.PathLike) -> list[Path]:
+    """Every temp file of an atomic write under ``root`` (what killed writers leave), sorted."""
+    root = Path(root)
+    return sorted(p for p in root.rglob(".*.tmp") if temp_target(p) is not None and p.is_file()) if root.is_dir() else []

@@ -81,6 +81,15 @@ def problem(kind: str, value) -> str | None:
     return None
 
 
+def natural(text) -> int | None:
+    """``text`` as a non-negative integer when it is ASCII digits only (``"12"``), else None. ``str.isdigit``
+    and ``int`` also take Unicode digits (``"²"``, ``"٣"``), which no id, option or environment value here
+    means."""
+    if isinstance(text, str) and text and text.isascii() and text.isdigit():
+        return int(text)
+    return None
+
+
 def check(kind: str, value, where: str):
     """``value`` if it is a valid ``kind`` id, else :class:`InputError` ``<where>: <kind> ...``."""
     why = problem(kind, value)

@@ -218,5 +218,5 @@ def test_refiners_refuse_fisheye_and_range_frames():
 
     assert shard_plan(DS("planar", "pinhole"), PS(), {"task_id": "t"}, 1)  # a pinhole stereo pair: one group per view
     for kind, model in (("range", "fisheye_equidistant"), ("range", "pinhole"), ("planar", "fisheye_equisolid")):
-        with pytest.raises(InputError, match="refiners take planar pinhole frames"):
+        with pytest.raises(InputError, match="refiners, self-supervised depth. take planar pinhole frames"):
             shard_plan(DS(kind, model), PS(), {"task_id": "t"}, 1)

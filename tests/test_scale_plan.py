@@ -136,7 +136,7 @@ def test_status_and_finalize_unchanged_on_the_session_dataset(ref, tmp_path):
     with pytest.raises(manifest.InvalidDataset) as exc:
         manifest.finalize(data)
     assert not (data / "dataset.json").exists()
-    manifest.finalize(data, check=False)  # the same manifest, written unchecked, for validate to read
+    (data / "dataset.json").write_text(written)  # the same manifest (sidecars unchanged), for validate to read
     assert exc.value.problems == validate.validate(data) != []
     assert any("sha256 differs from its sidecar" in p for p in exc.value.problems)
     # A sidecar gone: the task is missing.

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from orchardgen import ids
 from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.dataset")
@@ -91,9 +92,10 @@ def _default_task_index(task_index):
         return task_index
     env = os.environ.get("SLURM_ARRAY_TASK_ID", "").strip()
     if env:
-        if not env.isdigit():
+        n = ids.natural(env)
+        if n is None:
             raise InputError(f"SLURM_ARRAY_TASK_ID: must be a non-negative integer, got {env!r}")
-        return int(env)
+        return n
     return 0
 
 
@@ -213,12 +215,15 @@ def status_cmd(data, full, as_json) -> None:
 
 @group.command("finalize")
 @click.argument("data")
-def finalize_cmd(data) -> None:
-    """Write DATA/dataset.json from the plan and the shards' sidecars (every task must be done)."""
+@click.option("--full", is_flag=True, help="Read every row of every shard (stamps of earlier checks ignored).")
+def finalize_cmd(data, full) -> None:
+    """Write DATA/dataset.json from the plan and the shards' sidecars (every task must be done), after every
+    check of `dataset validate` passes (shards stamped by an earlier check of these exact bytes are not read row
+    by row again, unless --full)."""
     from orchardgen.dataset.manifest import InvalidDataset, finalize
 
     try:
-        doc = finalize(data)
+        doc = finalize(data, full=full)
     except InvalidDataset as exc:
         for p in exc.problems:
             click.echo(f"INVALID {p}")

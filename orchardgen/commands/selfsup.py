@@ -69,7 +69,10 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
     run = Path(out)
     if not resume and (run / "latest").exists():
         raise InputError(f"--out: {out} already holds a run; use --resume or another --out")
+    from orchardgen import dataset
     from orchardgen.selfsup.train import train
+
+    configs.check_dataset(cfg, dataset.open(data), config_path or "selfsup train")
 
     s = train(data, cfg, out, resume=resume, max_steps=max_steps, device=device)
     f, i = s["final"], s["initial"]

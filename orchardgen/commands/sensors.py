@@ -26,13 +26,15 @@ def run(data, sensor, name, params, split, camera_sets, seed) -> None:
     from orchardgen.sensors.run import make_set
 
     s = presets.resolve(sensor, params)
-    doc = make_set(data, s, name or s.name, split, camera_sets, seed)
+    doc = make_set(data, s, s.name if name is None else name, split, camera_sets, seed)
     rec = doc["sensor"]
     click.echo(f"wrote prediction set {doc['name']} ({rec['type']} sensor {rec['name']}): {rec['frames_measured']}"
                f" frames measured ({rec['measured']}), {100 * rec['valid_fraction']:.1f} % of their pixels with a"
                f" measurement; {len(doc['missing'])} dataset frames without one")
     for r in rec.get("rigs") or []:
-        click.echo(f"  rig f {r['focal_px']:.1f} px, baseline {r['baseline_m']:.4g} m: disparities"
+        at = f" (matched at {r['matched_at'][0]}x{r['matched_at'][1]}, f {r['matched_focal_px']:.1f} px)" \
+            if r.get("matched_at") and r["matched_focal_px"] != r["focal_px"] else ""
+        click.echo(f"  rig f {r['focal_px']:.1f} px{at}, baseline {r['baseline_m']:.4g} m: disparities"
                    f" {r['min_disparity']}..{r['min_disparity'] + r['num_disparities']} px (nearest depth"
                    f" {r['nearest_depth_m']:.3g} m), {r['pairs']} pairs")
 

@@ -194,17 +194,27 @@ def claim_work(work: Path, task: dict) -> None:
                                                          "config_hash": task["config_hash"]}) + "\n")
 
 
-def _temp_owner(p: Path) -> str | None:
-    """The task id of a temp file left by an atomic write (``.<task_id>.parquet.<random>.tmp``, a sidecar's
-    ``.<task_id>.json.<random>.tmp``, a failure record's ``.<task_id>.failed.json.<random>.tmp``)."""
-    name = p.name
-    if not (name.startswith(".") and name.endswith(".tmp")):
-        return None
-    target = name[1:].rsplit(".", 2)[0]
+def temp_owner(p: Path) -> str | None:
+    """The task id of a temp file left by an atomic write of a task's file (``.<task_id>.parquet.<random>.tmp``,
+    a sidecar's or stamp's ``.<task_id>.json.<random>.tmp``, a failure record's
+    ``.<task_id>.failed.json.<random>.tmp``)."""
+    target = atomic.temp_target(p)
     for suffix in (".parquet", ".failed.json", ".json"):
-        if target.endswith(suffix):
-            return target[: -len(suffix)] or None
+        if target is not None and target.endswith(suffix):
+            tid = target[: -len(suffix)]
+            return tid if ids.valid("task", tid) else None
     return None
+
+
+def task_busy(data_dir, task_id: str) -> bool:
+    """Whether another process holds the task's lock now (its writes are in progress)."""
+    if not (Path(data_dir) / ".locks" / f"{task_id}.lock").exists():
+        return False
+    try:
+        with task_lock(data_dir, task_id) as locked:
+            return not locked
+    except OSError:  # a read-only dataset: nobody writes in it
+        return False
 
 
 def remove_temp_files(directory: Path, task_id: str) -> None:
@@ -212,26 +222,31 @@ def remove_temp_files(directory: Path, task_id: str) -> None:
     holds the task's lock)."""
     if directory.is_dir():
         for p in directory.iterdir():
-            if p.is_file() and _temp_owner(p) == task_id:
+            if p.is_file() and temp_owner(p) == task_id:
                 p.unlink(missing_ok=True)
 
 
 def clean_leftovers(data_dir, plan: dict) -> dict:
-    """What killed runs left, for tasks no other process holds: temp files under shards/, sidecars/ and
-    status/, and the work folders of tasks that are done or no longer planned. Returns the counts removed."""
+    """What killed runs left, for tasks no other process holds: temp files of task files under shards/,
+    sidecars/, status/ and .validated/, and the work folders of tasks that are done or no longer planned.
+    Returns the counts removed."""
     data = Path(data_dir)
     tasks = {t["task_id"]: t for t in plan["tasks"]}
     removed = {"temp_files": 0, "work_folders": 0}
-    for sub in ("shards", "sidecars", "status"):
-        root = data / sub
-        for p in sorted(root.rglob(".*.tmp")) if root.is_dir() else []:
-            tid = _temp_owner(p)
-            if tid is None or not ids.valid("task", tid) or not p.is_file():
+    for sub in ("shards", "sidecars", "status", ".validated"):
+        for p in atomic.stray_temps(data / sub):
+            tid = temp_owner(p)
+            if tid is None:
                 continue
             with task_lock(data, tid) as locked:
                 if locked:
                     p.unlink(missing_ok=True)
                     removed["temp_files"] += 1
+    with atomic.dir_lock(data / ".locks" / "dataset.lock", wait=False) as locked:
+        if locked:  # no plan, trees or manifest write under way: their temp files are left over
+            for p in [*atomic.stray_temps(data / "trees"), *(q for q in atomic.stray_temps(data) if q.parent == data)]:
+                p.unlink(missing_ok=True)
+                removed["temp_files"] += 1
     work_root = data / ".work"
     for w in sorted(work_root.iterdir()) if work_root.is_dir() else []:
         if not ids.valid("task", w.name):

@@ -3,15 +3,17 @@
 Written from the plan and the sidecars (no timestamps, so the same shards give the same manifest),
 rewritten whenever the set of shards changes and whenever a build finds every task done. Like the plan
 it holds no machine path: shards are named relative to the dataset, the scene recipe as the plan has it.
-A new or changed manifest is written only after :func:`orchardgen.dataset.validate.validate` accepts the
-dataset it describes (:class:`InvalidDataset` otherwise): nothing finalizes a dataset that validate rejects.
-Every shard's sha256 is computed again; a shard whose rows were already checked (a stamp from its build or an
-earlier validate, for these exact bytes and checks) is not read row by row again.
+Every finalize runs :func:`orchardgen.dataset.validate.validate` on the dataset it describes, whether or not
+``dataset.json`` exists or changes, and writes the manifest only when it passes (:class:`InvalidDataset`
+otherwise, and a ``dataset.json`` already there is removed): nothing finalizes a dataset that validate rejects.
+Every shard's sha256 is computed again; a shard whose rows were already checked is not read row by row again
+only when its stamp is one this user's checker signed (:mod:`orchardgen.stamps`) for these exact bytes (the
+sha256 computed now and the same unchanged file), this sidecar and these checks. ``full`` (``dataset finalize
+--full``) ignores the stamps and reads every row.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from orchardgen import atomic, frames
@@ -32,12 +34,11 @@ class InvalidDataset(Exception):
         self.problems = list(problems)
 
 
-def finalize(data_dir, check: bool = True) -> dict:
-    """Write ``DATA/dataset.json`` from the plan and the sidecars (every task must be done). A manifest
-    that differs from the one on disk is first validated with the full ``dataset validate`` checks (with
-    ``check``; shards stamped by an earlier check of the same bytes are not read row by row again); on
-    problems it raises :class:`InvalidDataset`, writes nothing and removes a ``dataset.json`` of other shards
-    (the dataset is not finalized)."""
+def finalize(data_dir, full: bool = False) -> dict:
+    """Write ``DATA/dataset.json`` from the plan and the sidecars (every task must be done), after the full
+    ``dataset validate`` checks pass (shards stamped by an earlier check of the same bytes are not read row by
+    row again, unless ``full``); on problems it raises :class:`InvalidDataset`, writes nothing and removes
+    ``dataset.json`` (the dataset is not finalized)."""
     data = Path(data_dir)
     plan = plans.load_plan(data)
     entries = []
@@ -76,21 +77,21 @@ def finalize(data_dir, check: bool = True) -> dict:
                    "bytes": sum(e["bytes"] for e in entries), "trees": plan["totals"]["trees"],
                    "by_split": by_split},
     }
-    text = json.dumps(doc, indent=1) + "\n"
+    text = atomic.dumps(doc, data / "dataset.json", indent=1) + "\n"
     target = data / "dataset.json"
+    from orchardgen.dataset.validate import validate
+
+    problems = validate(data, manifest=doc, use_stamps=not full)
+    if problems:  # not finalized: a manifest already there would call it finished; it goes
+        target.unlink(missing_ok=True)
+        raise InvalidDataset(data_dir, problems)
     try:
         same = target.read_text() == text
     except (OSError, UnicodeDecodeError):
         same = False
     if not same:
-        if check:
-            from orchardgen.dataset.validate import validate
-
-            problems = validate(data, manifest=doc, use_stamps=True)
-            if problems:  # not finalized; a manifest of other shards would be wrong: it goes
-                target.unlink(missing_ok=True)
-                raise InvalidDataset(data_dir, problems)
-        atomic.write_text(target, text)
+        with atomic.dir_lock(data / ".locks" / "dataset.lock"):  # its temp file is not a killed run's
+            atomic.write_text(target, text)
     return doc
 
 

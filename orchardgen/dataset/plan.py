@@ -247,13 +247,14 @@ def write_plan(plan: dict, data_dir, trees: dict[str, str] | None = None) -> Non
     ``dataset.json`` made under another plan no longer describes what will be built and is removed."""
     check_plan(plan, data_dir)
     data = Path(data_dir)
-    for tid, text in sorted((trees or {}).items()):
-        target = tree_path(data, {"tree_id": tid})
-        if not target.is_file() or target.read_text() != text:
-            atomic.write_text(target, text)
-    p = plan_path(data_dir)
-    if not p.exists():
-        atomic.write_text(p, json.dumps(plan, indent=1) + "\n")
+    with atomic.dir_lock(data / ".locks" / "dataset.lock"):  # their temp files are not a killed run's
+        for tid, text in sorted((trees or {}).items()):
+            target = tree_path(data, {"tree_id": tid})
+            if not target.is_file() or target.read_text() != text:
+                atomic.write_text(target, text)
+        p = plan_path(data_dir)
+        if not p.exists():
+            atomic.write_json(p, plan)
     man = data / "dataset.json"
     try:
         stale = json.loads(man.read_text()).get("plan_sha256") != plan["sha256"]

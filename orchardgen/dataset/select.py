@@ -238,3 +238,29 @@ def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None
     return Splits(trees, entries, record)
 
 
+
+
+# ------------------------------------------------------------------------ what the learners take
+
+#: The one kind of frame the learners' warping and losses assume: planar z from a pinhole camera.
+LEARNER_FRAMES = ("planar", "pinhole")
+LENS_COLUMNS = ("frame_id", "camera_model", "depth_kind")
+
+
+def require_pinhole_planar(frames, who: str) -> None:
+    """Refuse (one line naming ``who`` and the frame) any frame that is not planar depth from a pinhole
+    camera: every learner (the refiners, self-supervised depth) warps with K and planar z, so a fisheye or
+    range frame would be mis-used, not learnt from. ``frames``: dicts with ``frame_id``, ``camera_model`` and
+    ``depth_kind`` (absent: pinhole, planar, as shards of schema 1 are)."""
+    for f in frames:
+        kind, model = f.get("depth_kind") or "planar", f.get("camera_model") or "pinhole"
+        if (kind, model) != LEARNER_FRAMES:
+            raise InputError(f"{who}: frame {f['frame_id']} holds {kind} depth from a {model} camera; the learners"
+                             " (refiners, self-supervised depth) take planar pinhole frames (rectify fisheye sets"
+                             " first: orchardgen dataset rectify)")
+
+
+def require_learnable(ds, entries, who: str) -> None:
+    """:func:`require_pinhole_planar` over every frame of the shards ``entries`` (their lens columns only)."""
+    for e in entries:
+        require_pinhole_planar(ds.rows(e, columns=list(LENS_COLUMNS)), who)

@@ -30,7 +30,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from orchardgen import atomic, ids
+from orchardgen import atomic, ids, stamps
 from orchardgen.dataset import columns
 from orchardgen.dataset import manifest as manifests
 from orchardgen.dataset import plan as plans
@@ -90,7 +90,7 @@ MAX_WORKERS = 8
 PARALLEL_SHARDS = 64
 
 
-STAMP_SCHEMA = "orchardgen.validated/1"
+STAMP_SCHEMA = "orchardgen.validated/2"
 #: What the checks are: a stamp made by other validators (this file or the column table changed) is not used.
 CHECKS = hashlib.sha256(Path(__file__).read_bytes() + Path(columns.__file__).read_bytes()).hexdigest()
 
@@ -100,10 +100,22 @@ def stamp_path(data_dir, e: dict) -> Path:
     return ids.join(Path(data_dir) / ".validated", "task", e["task_id"], ".json", where="task_id")
 
 
-def _stamp(e: dict, shard_sha: str, sidecar_sha: str) -> dict:
-    """What a stamp records: the checks, the manifest entry, the shard's and the sidecar's sha256."""
+def _identity(p: Path) -> list | None:
+    """What changes whenever a file's bytes do (device, inode, size, modification and change times: the
+    change time cannot be set back by a user), or None when it cannot be read."""
+    try:
+        st = p.stat()
+    except OSError:
+        return None
+    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+
+
+def _stamp(e: dict, shard_sha: str, sidecar_sha: str | None, ident: list | None) -> dict:
+    """What a stamp records: the checks, the manifest entry, the shard's and the sidecar's sha256 and the
+    shard file's identity (:func:`_identity`) when it was checked."""
     return {"schema": STAMP_SCHEMA, "task_id": e["task_id"], "checks": CHECKS,
-            "entry": {k: e[k] for k in sorted(e)}, "shard_sha256": shard_sha, "sidecar_sha256": sidecar_sha}
+            "entry": {k: e[k] for k in sorted(e)}, "shard_sha256": shard_sha, "sidecar_sha256": sidecar_sha,
+            "shard_identity": ident}
 
 
 def _sha256_of(p: Path) -> str | None:
@@ -130,11 +142,7 @@ def validate(data_dir, sample_every: int = 1, manifest: dict | None = None, use_
     data = Path(data_dir)
     problems: list[str] = []
     man = manifests.load(data) if manifest is None else manifests.check(manifest, data / "dataset.json")
-    listed = {e["path"] for e in man["shards"]}
-    for p in sorted((data / "shards").rglob("*")) if (data / "shards").is_dir() else []:
-        rel = str(p.relative_to(data))
-        if p.is_file() and rel not in listed:
-            problems.append(f"{rel}: file under shards/ that the manifest does not list")
+    problems += stray_files(data, {e["path"] for e in man["shards"]})
     split_of_tree: dict[str, set[str]] = {}
     for split, trees in man["splits"].items():
         for t in trees:
@@ -202,6 +210,7 @@ def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = F
     if not p.is_file():
         out.append(f"{rel}: {'missing' if not p.exists() else 'not a file'}")
         return out
+    ident = _identity(p)
     size = p.stat().st_size
     if size == 0:
         out.append(f"{rel}: empty file (0 bytes)")
@@ -214,9 +223,9 @@ def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = F
     if sc is not None and sha != sc["sha256"]:
         out.append(f"{rel}: sha256 differs from its sidecar {shards.sidecar_path(data, e).relative_to(data)}")
     stamp = None
-    if not out and sc is not None and isinstance(sc.get("frames"), list):
-        stamp = _stamp(e, sha, _sha256_of(shards.sidecar_path(data, e)))
-        if use_stamps and _read_stamp(data, e) == stamp:
+    if not out and sc is not None and isinstance(sc.get("frames"), list) and ident == _identity(p):
+        stamp = _stamp(e, sha, _sha256_of(shards.sidecar_path(data, e)), ident)
+        if use_stamps and _read_stamp(data, e) == stamp:  # these exact bytes passed these checks
             return [([], fid, [], (e["tree_id"], e["split"])) for fid in sc["frames"]]
     try:
         pf = pq.ParquetFile(str(p), page_checksum_verification=True)
@@ -249,28 +258,83 @@ def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = F
         out.append(f"{rel}: frame ids differ from those its sidecar lists")
     clean = all(not isinstance(x, str) and not x[0] and x[1] is not None and not x[2]
                 and x[3] == (e["tree_id"], e["split"]) for x in out)
-    if stamp is not None and clean and sample_every == 1 and stamp["sidecar_sha256"] is not None:
+    if (stamp is not None and clean and sample_every == 1 and stamp["sidecar_sha256"] is not None
+            and _identity(p) == stamp["shard_identity"]):
         _write_stamp(data, e, stamp)
     return out
 
 
 def _read_stamp(data: Path, e: dict) -> dict | None:
+    """The shard's stamp if this user's checker wrote it (its signature verifies, :mod:`orchardgen.stamps`),
+    else None: a stamp edited, forged, or written by someone else is no stamp."""
     try:
         doc = json.loads(stamp_path(data, e).read_text())
     except (OSError, ValueError):
         return None
-    return doc if isinstance(doc, dict) else None
+    return stamps.verified(doc)
 
 
 def _write_stamp(data: Path, e: dict, stamp: dict) -> None:
-    """Write a shard's stamp unless it is there already; a dataset that cannot be written to (read-only,
-    full) just has no stamp."""
+    """Write a shard's signed stamp unless it is there already; a dataset that cannot be written to
+    (read-only, full), or a user without a stamp key, just has no stamp."""
     if _read_stamp(data, e) == stamp:
         return
+    signed = stamps.sign(stamp)
+    if signed is None:
+        return
     try:
-        atomic.write_text(stamp_path(data, e), json.dumps(stamp, indent=1, sort_keys=True) + "\n")
+        atomic.write_json(stamp_path(data, e), signed, sort_keys=True)
     except OSError:
         pass
+
+
+def stray_files(data: Path, listed: set[str]) -> list[str]:
+    """What does not belong in a finished dataset: files under shards/ that the manifest does not list, temp
+    files of atomic writes anywhere (a killed writer's), staging folders of prediction sets (a killed or
+    running writer's) and task work folders. One line each."""
+    from orchardgen.dataset.build import task_busy, temp_owner
+
+    out = []
+    temps = set(atomic.stray_temps(data))
+    for p in sorted((data / "shards").rglob("*")) if (data / "shards").is_dir() else []:
+        rel = str(p.relative_to(data))
+        if p.is_file() and rel not in listed and p not in temps:
+            out.append(f"{rel}: file under shards/ that the manifest does not list")
+    for p in sorted(temps):
+        owner = temp_owner(p)
+        if owner is not None and task_busy(data, owner):
+            continue  # the write of a task another process holds: in progress, not left over
+        out.append(f"{p.relative_to(data)}: temp file of an interrupted write (the next run of the command that"
+                   " writes it removes it)")
+    staging = data / "predictions" / ".staging~"
+    if staging.is_dir() and any(q.name != "lock" for q in staging.iterdir()):
+        out.append("predictions/.staging~: prediction sets being written, or left by a killed writer"
+                   f" ({', '.join(sorted(q.name for q in staging.iterdir() if q.name != 'lock'))[:200]})")
+    work = data / ".work"
+    if work.is_dir() and any(work.iterdir()):
+        out.append(f".work: work folders of unfinished tasks ({', '.join(sorted(q.name for q in work.iterdir()))[:200]})")
+    return out
+
+
+def verify_file(data_dir, e: dict) -> str | None:
+    """Why a listed shard's bytes are not the manifest's (None: they are), for readers: its size, and its
+    sha256 unless its stamp proves the file has not changed since these checks read it (same identity,
+    :func:`_identity`, and the manifest's entry). Page checksums then cover what is read; this covers the
+    rest of the file."""
+    data = Path(data_dir)
+    p = shards.shard_path(data, e)
+    ident = _identity(p)
+    if ident is None:
+        return "missing"
+    if ident[2] != e["bytes"]:
+        return f"{ident[2]} bytes, the manifest says {e['bytes']}"
+    st = _read_stamp(data, e)
+    if (st is not None and st.get("shard_identity") == ident and st.get("checks") == CHECKS
+            and st.get("entry") == {k: e[k] for k in sorted(e)} and st.get("shard_sha256") == e["sha256"]):
+        return None
+    if shards.sha256_file(p) != e["sha256"]:
+        return "sha256 differs from the manifest (corrupt or replaced)"
+    return None
 
 
 def check_shard(data_dir, entry: dict) -> list[str]:

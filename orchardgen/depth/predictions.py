@@ -32,7 +32,6 @@ import ctypes.util
 import errno
 import fcntl
 import glob as globlib
-import json
 import logging
 import os
 import re
@@ -89,21 +88,38 @@ _HOST = socket.gethostname().replace("~", "_") or "host"
 
 @contextlib.contextmanager
 def _locked(root: Path, exclusive: bool = True):
-    """An flock on DATA/predictions/.staging~/lock: swaps hold it exclusively, readers that miss a set share it."""
+    """An flock on DATA/predictions/.staging~/lock: swaps hold it exclusively, readers that miss a set share it.
+    An exclusive holder that leaves ``.staging~`` holding nothing but the lock removes both (no writer is then
+    under way), so a finished or refused write leaves nothing behind; a process that locked a lock file so
+    removed tries again on the new one."""
     staging = root / STAGING
-    try:
-        staging.mkdir(parents=True, exist_ok=True)
-        fd = os.open(staging / "lock", os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError:
-        if exclusive:
-            raise
-        yield  # a read-only dataset: nobody can be swapping sets in it
-        return
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
-        yield
-    finally:
-        os.close(fd)
+    while True:
+        try:
+            if exclusive:
+                staging.mkdir(parents=True, exist_ok=True)
+            fd = os.open(staging / "lock", os.O_RDWR | (os.O_CREAT if exclusive else 0), 0o666)
+        except OSError:
+            if exclusive:
+                raise
+            yield  # no lock file (nobody is swapping), or a read-only dataset
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+            try:
+                same = os.fstat(fd).st_ino == os.stat(staging / "lock").st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                continue  # locked a lock file its last holder removed
+            yield
+            if exclusive:
+                with contextlib.suppress(OSError):
+                    if {q.name for q in staging.iterdir()} == {"lock"}:
+                        (staging / "lock").unlink()
+                        staging.rmdir()
+            return
+        finally:
+            os.close(fd)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -122,7 +138,7 @@ def _staged(root: Path, name: str, tag: str):
     staging = root / STAGING
     for p in staging.glob(f"{name}~{tag}~*") if staging.is_dir() else []:
         parts = p.name.split("~")
-        if len(parts) >= 5 and parts[0] == name and parts[1] == tag and parts[3].isdigit():
+        if len(parts) >= 5 and parts[0] == name and parts[1] == tag and ids.natural(parts[3]) is not None:
             out.append((p, parts[2], int(parts[3])))
     return sorted(out, key=lambda t: t[0].stat().st_mtime if t[0].exists() else 0, reverse=True)
 
@@ -188,6 +204,13 @@ def _swap_in(new: Path, final: Path) -> None:
         atomic._fsync_dir(root)
 
 
+def _drop(tmp: Path) -> None:
+    """Remove a writer's staging folder (and ``.staging~`` when nothing else is in it)."""
+    shutil.rmtree(tmp, ignore_errors=True)
+    with contextlib.suppress(OSError), _locked(tmp.parent.parent):
+        pass
+
+
 class Writer:
     """Write a prediction set task by task into a staging folder beside the old set; :meth:`finish` writes
     the manifest and swaps the whole folder in. A set is complete or absent: a failed or killed writer
@@ -208,9 +231,9 @@ class Writer:
         root = self.dir.parent
         with _locked(root):
             _recover(root, name)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f"{name}~new~{_HOST}~{os.getpid()}~", dir=root / STAGING))
+            self.tmp = Path(tempfile.mkdtemp(prefix=f"{name}~new~{_HOST}~{os.getpid()}~", dir=root / STAGING))
         os.chmod(self.tmp, 0o777 & ~_umask())
-        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self.tmp), True)
+        self._cleanup = weakref.finalize(self, _drop, self.tmp)
         self.name, self.kind, self.source = name, kind, source
         self.generation = uuid.uuid4().hex
         self.files: list[dict] = []
@@ -254,7 +277,7 @@ class Writer:
                               " non-finite where the footprint touches a non-finite input",
                "frames": sum(f["rows"] for f in self.files), "files": self.files,
                "missing": missing, "extra": extra, **(extra_info or {}), "generation": self.generation}
-        atomic.write_text(self.tmp / "predictions.json", json.dumps(doc, indent=1) + "\n")
+        atomic.write_json(self.tmp / "predictions.json", doc)
         _swap_in(self.tmp, self.dir)
         self._cleanup.detach()
         return doc

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from orchardgen.errors import InputError
+from orchardgen.dataset.select import require_pinhole_planar
 from orchardgen.frames import MASKS
 
 MASK_NAMES = ("trunk", "tree", "spur", "box")
@@ -85,12 +86,7 @@ def shard_plan(ds, ps, entry: dict, pairs: int) -> list[list[str]]:
     if not have:
         return []
     metas = [f for f in ds.rows(entry, columns=PLAN_COLUMNS) if f["frame_id"] in have]
-    for f in metas:  # the refiners warp with K and planar z: a fisheye or range frame is refused, not mis-used
-        kind, model = f.get("depth_kind") or "planar", f.get("camera_model") or "pinhole"
-        if (kind, model) != ("planar", "pinhole"):
-            raise InputError(f"refine: frame {f['frame_id']} holds {kind} depth from a {model} camera; the"
-                             " refiners take planar pinhole frames (rectify fisheye sets first: orchardgen dataset"
-                             " rectify)")
+    require_pinhole_planar(metas, "refine")  # the refiners warp with K and planar z
     return [[metas[k]["frame_id"] for k in order] for order in _orders(metas, pairs)]
 
 

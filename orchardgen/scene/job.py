@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchardgen import __version__, camera
+from orchardgen import __version__, camera, ids
 from orchardgen.errors import InputError
 from orchardgen.frames import CONVENTIONS, LABELS
 from orchardgen.scene.objects import (JOB_VERSION, Bark, BoxAnchor, CylindersObject, FrameSpec, Lighting,
@@ -24,9 +24,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
 
 def cpu_threads() -> int:
     """Threads for Cycles: SLURM_CPUS_PER_TASK when set, else this process's CPU affinity."""
-    v = os.environ.get("SLURM_CPUS_PER_TASK", "").strip()
-    if v.isdigit() and int(v) > 0:
-        return int(v)
+    v = ids.natural(os.environ.get("SLURM_CPUS_PER_TASK", "").strip())
+    if v is not None and v > 0:
+        return v
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from orchardgen.config import REQUIRED, Spec, Table, _show, check_schema, fill, opt, read_field, read_value
+from orchardgen import ids
 from orchardgen.errors import InputError
 
 SCHEMA = "orchardgen.scene/1"
@@ -326,8 +327,9 @@ def load(path) -> SceneRecipe:
     recipe = fill(SceneRecipe, t, defaults={"name": Path(path).stem}, path=str(path))
     sets = {}
     for sname, st in t.tables("camera_sets").items():
-        if not sname.replace("_", "").replace("-", "").isalnum():
-            t.fail(f"camera_sets.{sname}", "name must be letters, digits, '_' or '-'")
+        why = ids.problem("camera_set", sname)
+        if why:
+            t.fail(f"camera_sets.{sname}", why)
         sets[sname] = fill(CameraSet, st, name=sname,
                            defaults={"intrinsics": recipe.intrinsics, "resolution": recipe.render.resolution})
     if not sets:

@@ -89,6 +89,22 @@ class SelfsupConfig:
         return asdict(self)
 
 
+def check_dataset(cfg: SelfsupConfig, ds, where: str, splits=None) -> None:
+    """Refuse, before anything runs, a dataset this configuration cannot learn from or predict: a split it
+    names that the dataset lacks (``splits``: those read, default the config's train and validation splits),
+    and any frame of those shards that is not planar pinhole (:func:`orchardgen.dataset.select.require_learnable`)."""
+    from orchardgen.dataset.select import require_learnable
+    from orchardgen.selfsup.data import entries
+
+    named = (("train_split", cfg.train_split), ("val_split", cfg.val_split)) if splits is None else \
+        tuple(("--split", s) for s in splits)
+    for key, split in named:
+        if split not in ds.splits:
+            raise InputError(f"{where}: {key}: the dataset has no split {split!r} (it has: {', '.join(sorted(ds.splits))})")
+    for _, split in named:
+        require_learnable(ds, entries(ds, split, cfg.camera_sets), where)
+
+
 def load(path) -> SelfsupConfig:
     """A configuration file (every key optional)."""
     t = Table.load(path)

@@ -19,6 +19,7 @@ import torch
 from orchardgen import dataset
 from orchardgen.depth.predictions import Writer
 from orchardgen.errors import InputError
+from orchardgen.selfsup import config as configs
 from orchardgen.selfsup import data, poses
 from orchardgen.selfsup.train import _sequence_steps, load_run, predict_depth
 
@@ -37,6 +38,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, scale: str =
     if not shard_entries:
         raise InputError(f"{data_dir}: no shards in split(s) {', '.join(splits)}"
                          + (f" of camera sets {', '.join(cfg.camera_sets)}" if cfg.camera_sets else ""))
+    configs.check_dataset(cfg, ds, "selfsup predict", splits=splits)
     w = Writer(data_dir, name, "metric", {"selfsup_run": str(Path(run_dir).resolve()), "poses": cfg.poses,
                                           "scale": scale, "cmoga": cfg.cmoga,
                                           "working_size": [cfg.width, cfg.height]})

@@ -44,13 +44,14 @@ class StereoSensor:
                             doc="the real camera's baseline (m); the rig's own baseline is what is used")
     baseline_tolerance: float = opt(0.05, lo=0, hi=10.0,
                                     doc="relative difference of the rig's baseline to baseline_m that is reported")
-    min_depth_m: float = opt(0.3, lo=0, lo_open=True, doc="nearest depth searched (sets the disparity range)")
-    max_depth_m: float = opt(20.0, lo=0, lo_open=True, doc="farther measurements are dropped")
+    min_depth_m: float = opt(0.3, lo=0, lo_open=True, hi=100.0, doc="nearest depth searched (m; sets the"
+                             " disparity range)")
+    max_depth_m: float = opt(20.0, lo=0, lo_open=True, hi=1000.0, doc="farther measurements are dropped (m)")
     max_disparities: int = opt(256, lo=16, hi=2048,
                                doc="cap on SGBM numDisparities (rounded up to a multiple of 16)")
     block_size: int = opt(5, lo=1, hi=31, doc="SGBM blockSize (odd)")
-    p1: float = opt(8.0, lo=0, doc="SGBM P1 = p1 · block_size² (one grey channel)")
-    p2: float = opt(32.0, lo=0, doc="SGBM P2 = p2 · block_size² (> P1)")
+    p1: float = opt(8.0, lo=0, hi=1000.0, doc="SGBM P1 = p1 · block_size² (one grey channel)")
+    p2: float = opt(32.0, lo=0, hi=4000.0, doc="SGBM P2 = p2 · block_size² (> P1)")
     uniqueness_ratio: int = opt(10, lo=0, hi=100, doc="SGBM uniquenessRatio (%)")
     speckle_window: int = opt(100, lo=0, hi=100000, doc="SGBM speckleWindowSize (px; 0 = off)")
     speckle_range: int = opt(2, lo=0, hi=64, doc="SGBM speckleRange (disparity px)")
@@ -60,13 +61,17 @@ class StereoSensor:
     mode: str = opt("sgbm", choices=SGBM_MODES, doc="SGBM mode: sgbm (5 paths), hh (8 paths), 3way, hh4")
     image_noise_dn: float = opt(1.0, lo=0, hi=64.0,
                                 doc="σ of Gaussian noise added to each 8-bit grey image before matching (seeded)")
-    native_focal_px: float = opt(0.0, lo=0, doc="the real camera's focal length (px) at its depth resolution:"
-                                 " a rig with a longer one is matched on images resampled to it (0 = the"
+    native_focal_px: float = opt(0.0, lo=0, hi=20000.0, doc="the real camera's focal length (px) at its depth"
+                                 " resolution: a rig with a longer one is matched on images resampled to it (0 = the"
                                  " dataset's resolution)")
+    smallest_mode: tuple[int, int] = opt((0, 0), lo=0, hi=8192, doc="the camera's smallest depth mode (width,"
+                                         " height px): a frame narrower than it is matched on its pairs resampled"
+                                         " up to that width (the frame's field of view kept) and the depth"
+                                         " resampled back, never at a resolution the camera has not ([0, 0]: none)")
     edge_erosion_px: int = opt(1, lo=0, hi=16, doc="holes within this many (matching) pixels of a hole or of a"
                                " disparity jump: the cameras' confidence filtering at depth edges")
-    edge_jump_px: float = opt(1.0, lo=0, lo_open=True, doc="a disparity step between neighbours larger than this"
-                              " (px) is a depth edge")
+    edge_jump_px: float = opt(1.0, lo=0, lo_open=True, hi=2048.0, doc="a disparity step between neighbours larger"
+                              " than this (px) is a depth edge")
     texture_threshold: float = opt(1.0, lo=0, hi=255.0,
                                    doc="holes where the block's mean |horizontal gradient| (8-bit steps per px) is"
                                        " below this (keep it above ≈0.56·image_noise_dn)")
@@ -80,6 +85,8 @@ class StereoSensor:
             t.fail("p2", f"must be > p1 ({self.p1:g}), got {self.p2:g}")
         if not self.max_depth_m > self.min_depth_m:
             t.fail("max_depth_m", f"must be > min_depth_m ({self.min_depth_m:g}), got {self.max_depth_m:g}")
+        if (self.smallest_mode[0] > 0) != (self.smallest_mode[1] > 0):
+            t.fail("smallest_mode", f"must be [width, height] (both > 0) or [0, 0], got {list(self.smallest_mode)}")
 
 
 @dataclass(frozen=True)
@@ -87,17 +94,17 @@ class TofSensor:
     """Amplitude-modulated continuous-wave time of flight, from the rendered depth (see :mod:`.tof`)."""
 
     name: str = opt("custom_tof", doc="name recorded with the measurements")
-    min_range_m: float = opt(0.5, lo=0, doc="nearer surfaces give no measurement")
-    max_range_m: float = opt(3.86, lo=0, lo_open=True, doc="farther surfaces give no measurement")
+    min_range_m: float = opt(0.5, lo=0, hi=100.0, doc="nearer surfaces give no measurement (m)")
+    max_range_m: float = opt(3.86, lo=0, lo_open=True, hi=1000.0, doc="farther surfaces give no measurement (m)")
     sigma_ref_m: float = opt(0.017, lo=0, hi=1.0, doc="range noise σ (m) at sigma_ref_range_m")
-    sigma_ref_range_m: float = opt(3.86, lo=0, lo_open=True, doc="range (m) where σ = sigma_ref_m")
+    sigma_ref_range_m: float = opt(3.86, lo=0, lo_open=True, hi=1000.0, doc="range (m) where σ = sigma_ref_m")
     sigma_exponent: float = opt(2.0, lo=0, hi=4.0, doc="σ(r) = sigma_ref_m · (r / sigma_ref_range_m)^exponent")
     sigma_floor_m: float = opt(0.0, lo=0, hi=1.0, doc="σ never below this (m)")
-    edge_threshold_m: float = opt(0.05, lo=0, lo_open=True,
+    edge_threshold_m: float = opt(0.05, lo=0, lo_open=True, hi=100.0,
                                   doc="a neighbour this much farther or nearer (range, m) is another surface")
     footprint_px: int = opt(1, lo=1, hi=8, doc="a pixel's footprint reaches this many pixels around it")
     flying_fraction: float = opt(1.0, lo=0, hi=1, doc="share of the pixels at a depth edge that mix two surfaces")
-    min_amplitude: float = opt(0.1, lo=0, doc="relative return amplitude below which a pixel drops out")
+    min_amplitude: float = opt(0.1, lo=0, hi=1000.0, doc="relative return amplitude below which a pixel drops out")
     reflectance_ref: float = opt(0.18, lo=0, lo_open=True, hi=1.0,
                                  doc="linear luminance that, facing the camera at max_range_m, has amplitude 1")
     random_dropout: float = opt(0.0, lo=0, hi=1, doc="extra share of pixels dropped at random")
@@ -126,17 +133,22 @@ _STEREOLABS = "Stereolabs ZED SDK documentation, 'Depth Settings': ZED 2i wide (
 _ZED_BASE = "Stereolabs ZED 2i datasheet: 120 mm baseline"
 _INTEL = ("Intel RealSense D400 series datasheet and 'Tuning depth cameras for best performance' (Grunnet-Jepsen,"
           " Sweetser, Woodfill): MinZ = f·B/126, the D4 vision processor's 126-px disparity search")
+_INTEL_MODES = ("Intel RealSense D400 series datasheet, depth stream resolutions: 1280x720 down to 424x240 (the"
+                " smallest standard depth mode)")
 _KINECT = "Microsoft, Azure Kinect DK hardware specification, depth camera NFOV unbinned (640×576, 75°×65°)"
 
 PRESETS: dict[str, Sensor] = {
     "zed2i": StereoSensor(name="zed2i", baseline_m=0.12, min_depth_m=0.3, max_depth_m=20.0, max_disparities=256,
-                          block_size=5, uniqueness_ratio=10, speckle_window=100, speckle_range=2),
+                          block_size=5, uniqueness_ratio=10, speckle_window=100, speckle_range=2,
+                          smallest_mode=(672, 376)),
     # Emitter off: the D435's IR projector adds a dot pattern that gives texture to near, plain surfaces; this
     # preset models the pattern-free passive mode (projector off, or far/sunlit scenes it does not reach).
     "d435": StereoSensor(name="d435", baseline_m=0.05, min_depth_m=0.1, max_depth_m=10.0, max_disparities=128,
-                         block_size=7, uniqueness_ratio=10, speckle_window=100, speckle_range=2),
+                         block_size=7, uniqueness_ratio=10, speckle_window=100, speckle_range=2,
+                         smallest_mode=(424, 240)),
     "d405": StereoSensor(name="d405", baseline_m=0.018, min_depth_m=0.07, max_depth_m=0.5, max_disparities=128,
-                         block_size=5, uniqueness_ratio=10, speckle_window=100, speckle_range=2),
+                         block_size=5, uniqueness_ratio=10, speckle_window=100, speckle_range=2,
+                         smallest_mode=(424, 240)),
     "azure_kinect_nfov": TofSensor(name="azure_kinect_nfov", min_range_m=0.5, max_range_m=3.86, sigma_ref_m=0.017,
                                    sigma_ref_range_m=3.86, sigma_exponent=2.0),
 }
@@ -160,19 +172,22 @@ _STEREO_COMMON = {
 #: Where each preset number comes from: ``SOURCES[preset][field]``.
 SOURCES: dict[str, dict[str, str]] = {
     "zed2i": {**_STEREO_COMMON, "baseline_m": _ZED_BASE, "min_depth_m": _STEREOLABS, "max_depth_m": _STEREOLABS,
-              "max_disparities": _CAP},
+              "max_disparities": _CAP,
+              "smallest_mode": "Stereolabs ZED 2i datasheet / ZED SDK video modes: 2208x1242, 1920x1080, 1280x720 and"
+                               " VGA 672x376 (the smallest)"},
     "d435": {**_STEREO_COMMON, "baseline_m": "Intel RealSense D400 series datasheet: D435 baseline 50 mm",
              "min_depth_m": "lower bound only: the 128-disparity search sets the nearest depth (MinZ = f·B/126, "
                             + _INTEL + ")",
              "max_depth_m": "Intel RealSense D400 series datasheet: D435 range up to about 10 m (depends on"
                             " calibration, scene and light)",
              "max_disparities": "128: " + _INTEL + " (rounded up to OpenCV's multiple of 16)",
+             "smallest_mode": _INTEL_MODES,
              "block_size": "modelling choice (7, a larger window for the lower-contrast IR-like images)"},
     "d405": {**_STEREO_COMMON, "baseline_m": "Intel RealSense D405 datasheet (D401 module): 18 mm baseline",
              "min_depth_m": "Intel RealSense D405 datasheet: ideal range 7–50 cm (Min-Z 70 mm at 848×480)",
              "max_depth_m": "Intel RealSense D405 datasheet: the ideal range's far end, 50 cm (the camera reports"
                             " farther depth with quickly growing error: raise max_depth_m to keep it)",
-             "max_disparities": "128: " + _INTEL},
+             "max_disparities": "128: " + _INTEL, "smallest_mode": _INTEL_MODES},
     "azure_kinect_nfov": {
         "name": "the preset's name",
         "min_range_m": _KINECT + ": operating range 0.5–3.86 m",

@@ -29,6 +29,7 @@ from collections import Counter
 
 import numpy as np
 
+from orchardgen import ids
 from orchardgen.depth.predictions import Writer
 from orchardgen.errors import InputError
 from orchardgen.sensors import presets, stereo, tof
@@ -98,7 +99,7 @@ def _stereo_rows(ds, entry, sensor: StereoSensor, seed: int, st: _Stats):
                 st.skip(f"rig not rectified: {exc}", left["frame_id"])
                 continue
             st.rigs[(round(info["focal_px"], 3), round(info["baseline_m"], 5), info["min_disparity"],
-                     info["num_disparities"])] += 1
+                     info["num_disparities"], tuple(info["matched_at"]), round(info["matched_focal_px"], 3))] += 1
             st.add(z)
             yield left["frame_id"], z
 
@@ -150,8 +151,9 @@ def make_set(data_dir, sensor: Sensor, name: str, split=None, camera_sets=None, 
     up to ``preview_frames`` frames); returns its manifest (``sensor`` holds what was done)."""
     from orchardgen import dataset
 
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"--seed: must be a non-negative integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise InputError(f"--seed: must be an integer from 0 to 2**63-1, got {seed!r}")
+    ids.check("set", name, "--name")
     ds = dataset.open(data_dir)
     entries = ds.select(split=split, camera_set=list(camera_sets) if camera_sets else None)
     if not entries:
@@ -192,8 +194,9 @@ def _record(sensor: Sensor, seed: int, st: _Stats, split, camera_sets) -> dict:
     if isinstance(sensor, StereoSensor):
         rec["measured"] = "the left view of each rectified stereo pair"
         rec["rigs"] = [{"focal_px": f, "baseline_m": b, "min_disparity": lo, "num_disparities": n,
-                        "nearest_depth_m": f * b / (lo + n), "pairs": c}
-                       for (f, b, lo, n), c in sorted(st.rigs.items())]
+                        "matched_at": list(at), "matched_focal_px": fm, "nearest_depth_m": fm * b / (lo + n),
+                        "pairs": c}
+                       for (f, b, lo, n, at, fm), c in sorted(st.rigs.items())]
         off = [r for r in rec["rigs"] if abs(r["baseline_m"] - sensor.baseline_m) > sensor.baseline_tolerance * sensor.baseline_m]
         rec["baseline_differs"] = {
             "sensor_baseline_m": sensor.baseline_m, "pairs": sum(r["pairs"] for r in off),

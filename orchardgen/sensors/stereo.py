@@ -23,6 +23,13 @@ the small isolated regions they are on a real camera. minDisparity also keeps th
 rendered pairs match their own sampling noise (Cycles draws the same pattern in both views). OpenCV returns 1/16-px fixed point; a pixel is a hole (NaN) where the matcher
 found nothing, where d ≤ 0, and where z = f_x·b/d is outside [min_depth_m, max_depth_m]. The leftmost
 minDisparity + numDisparities columns can have no match in the right image and are holes, as on real cameras.
+
+**Resolution.** A frame narrower than the sensor's ``smallest_mode`` is matched on its pair resampled up to
+that width (bilinear, the frame's field of view and aspect kept, so the focal length in matching pixels grows
+by the same factor) and the depth resampled back (each frame pixel takes the measurement at its centre): a
+camera is never simulated at a resolution it does not have (at 320 px the zed2i's disparity search would leave
+two thirds of the frame unmatchable). A rig with a focal length longer than ``native_focal_px`` is matched on
+its pair resampled down to it. ``matched_at`` records the size used.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import math
 import cv2
 import numpy as np
 
+from orchardgen import ids
 from orchardgen.sensors.presets import StereoSensor
 
 #: Largest rotation (rad) between the two cameras of a rig, and largest off-axis displacement as a share of
@@ -49,7 +57,8 @@ def pairs_of_group(views: list[str]) -> list[tuple[int, int]]:
     if "l" in pos and "r" in pos:
         out.append((pos["l"], pos["r"]))
     for v, i in pos.items():
-        if v.isdigit() and int(v) % 2 == 0 and str(int(v) + 1) in pos:
+        n = ids.natural(v)
+        if n is not None and n % 2 == 0 and str(n + 1) in pos:
             out.append((i, pos[str(int(v) + 1)]))
     return sorted(out)
 
@@ -152,7 +161,13 @@ def measure(left_rgb: np.ndarray, right_rgb: np.ndarray, K_l, c2w_l, K_r, c2w_r,
         raise ValueError(f"the views differ in size ({left_rgb.shape[:2]} and {right_rgb.shape[:2]})")
     H, W = left_rgb.shape[:2]
     f_match, size = fx, (W, H)
-    if sensor.native_focal_px > 0 and fx > sensor.native_focal_px * (1 + 1e-9):
+    mode_w = sensor.smallest_mode[0]
+    if mode_w > 0 and W < mode_w:  # never matched below the camera's smallest mode: up to its width, FOV kept
+        size = (mode_w, max(1, round(H * mode_w / W)))
+        f_match = fx * mode_w / W
+        left_rgb = cv2.resize(left_rgb, size, interpolation=cv2.INTER_LINEAR)
+        right_rgb = cv2.resize(right_rgb, size, interpolation=cv2.INTER_LINEAR)
+    elif sensor.native_focal_px > 0 and fx > sensor.native_focal_px * (1 + 1e-9):
         s = sensor.native_focal_px / fx
         size = (max(1, round(W * s)), max(1, round(H * s)))
         f_match = fx * size[0] / W
