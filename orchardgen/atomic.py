@@ -107,7 +107,7 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 # ------------------------------------------------------------------------------------------- JSON
 
-def _non_finite(obj, where: str = "") -> tuple[str, float] | None:
+def non_finite(obj, where: str = "") -> tuple[str, float] | None:
     """The first non-finite number in ``obj`` (its dotted field and value), or None."""
     import math
 
@@ -119,12 +119,12 @@ def _non_finite(obj, where: str = "") -> tuple[str, float] | None:
         return None if math.isfinite(v) else (where or "(the document)", v)
     if isinstance(obj, dict):
         for k, v in obj.items():
-            hit = _non_finite(v, f"{where}.{k}" if where else str(k))
+            hit = non_finite(v, f"{where}.{k}" if where else str(k))
             if hit:
                 return hit
     elif isinstance(obj, (list, tuple)):
         for i, v in enumerate(obj):
-            hit = _non_finite(v, f"{where}[{i}]")
+            hit = non_finite(v, f"{where}[{i}]")
             if hit:
                 return hit
     return None
@@ -148,7 +148,7 @@ def dumps(obj, where, **kw) -> str:
     try:
         return json.dumps(obj, allow_nan=False, default=kw.pop("default", default), **kw)
     except ValueError:
-        hit = _non_finite(obj)
+        hit = non_finite(obj)
         field, value = hit if hit else ("(the document)", float("nan"))
         raise InputError(f"{where}: {field}: must be a finite number, got {value}") from None
 

@@ -220,7 +220,7 @@ def write(directory, frame_id: str, rgb: np.ndarray, depth: np.ndarray, labels: 
         write_instances_exr(instances_path(directory, frame_id), instances)
     else:
         instances_path(directory, frame_id).unlink(missing_ok=True)
-    atomic.write_text(p["meta"], json.dumps(meta, indent=1) + "\n")
+    atomic.write_json(p["meta"], meta)
 
 
 def read(directory, frame_id: str) -> dict:

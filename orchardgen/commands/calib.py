@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from orchardgen.commands.sensors import sensor_options
-from orchardgen.commands.types import FiniteFloat, finite, number_list, split_options
+from orchardgen.commands.types import FiniteFloat, count, finite, number_list, split_options
 from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.calib")
@@ -28,7 +28,7 @@ def _draw(split_seed, split_trees, val_fraction) -> dict:
 def _write_json(path, doc) -> None:
     from orchardgen import atomic
 
-    atomic.write_text(path, json.dumps(doc, indent=1, default=float) + "\n")
+    atomic.write_json(path, doc)
 
 
 def _pairs(text: str, what: str):
@@ -51,7 +51,7 @@ def preprocessing_options(f):
     f = click.option("--winsor", default="0,100", show_default=True, help="Per-frame winsorisation LO,HI percent.")(f)
     f = click.option("--erosion", type=click.IntRange(0, MAX_EROSION), default=0, show_default=True,
                      help="Mask erosion radius (px).")(f)
-    f = click.option("--min-gt-std", type=FiniteFloat(lo=0), default=0.0, show_default=True,
+    f = click.option("--min-gt-std", type=FiniteFloat(lo=0, hi=1000), default=0.0, show_default=True,
                      help="Leave out frames whose masked GT depth std (m) is below this.")(f)
     return f
 
@@ -61,7 +61,7 @@ def scoring_options(f):
     f = click.option("--depth-kind", type=click.Choice(["planar", "range"]), default=None,
                      help="Compare this depth kind: range (fisheye) frames converted to planar z, or planar z to"
                           " range. Default: planar pinhole frames only (others are refused).")(f)
-    f = click.option("--floor", type=FiniteFloat(lo=0, lo_open=True), default=1e-3, show_default=True,
+    f = click.option("--floor", type=FiniteFloat(lo=0, lo_open=True, hi=1000), default=1e-3, show_default=True,
                      help="Metres: a calibrated depth <= 0 or non-finite is scored here, and counted.")(f)
     return f
 
@@ -177,7 +177,7 @@ def predictions_group() -> None:
 @click.option("--pattern", default="{frame_id}.npy", show_default=True,
               help="File name per frame; fields {frame_id} {tree_id} {split} {material} {camera_set} {shot} {view}.")
 @click.option("--kind", type=click.Choice(["metric", "relative", "disparity"]), default="metric", show_default=True)
-@click.option("--scale", type=FiniteFloat(nonzero=True), help="Multiply values by this (required for 16-bit PNG, e.g. 0.001 for mm).")
+@click.option("--scale", type=FiniteFloat(lo=-1e6, hi=1e6, nonzero=True), help="Multiply values by this (required for 16-bit PNG, e.g. 0.001 for mm).")
 def import_cmd(data, name, from_dir, pattern, kind, scale) -> None:
     """Import .npy, EXR or 16-bit PNG predictions; missing and extra frames are reported."""
     from orchardgen.depth.predictions import import_dir
@@ -224,7 +224,7 @@ def calibrate_group() -> None:
 @scoring_options
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Processes reducing shards.")
+@click.option("--jobs", type=count(1, 1024), default=1, show_default=True, help="Processes reducing shards.")
 @split_options("calib.json (split_draw)")
 @click.option("--out", required=True, help="calib.json to write.")
 def fit_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, train_split, val_split, jobs,
@@ -298,7 +298,7 @@ def apply_cmd(data, calib_path, pred, name, granularity, force) -> None:
 @scoring_options
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
 @split_options("best.json (split_draw)")
 @click.option("--out", required=True, help="Output directory: sweep.csv, best.json, summary.txt.")
 def sweep_cmd(data, pred, mask, winsors, erosions, stds, spaces, floor, depth_kind, train_split, val_split, jobs,
@@ -347,7 +347,7 @@ def anchor_group() -> None:
               " position ranges too (cam[0:4]).")
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
 @split_options("the output JSON (split_draw)")
 @click.option("--out", required=True, help="Output JSON; a Table-3-like summary goes beside it (.txt).")
 def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, force, box_depth,
@@ -389,11 +389,11 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
 @click.option("--pred", required=True, help="A metric prediction set.")
 @click.option("--against", help="A second metric set: both are scored on the frames they share only.")
 @click.option("--mask", type=MASKS, default="trunk", show_default=True)
-@click.option("--range", "depth_range", nargs=2, type=FiniteFloat(lo=0), default=(0.01, 20.0), show_default=True,
+@click.option("--range", "depth_range", nargs=2, type=FiniteFloat(lo=0, hi=1000), default=(0.01, 20.0), show_default=True,
               help="GT depth range MIN MAX (m).")
 @scoring_options
 @click.option("--split", default="val", show_default=True)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
 @split_options("the output JSON (split_draw); --split is then train or val")
 @click.option("--out", help="JSON to write (default DATA/predictions/PRED/eval_<split>_<mask>.json, with --split-seed"
                             " eval_<split>_s<SEED>_<mask>.json, with --against ..._vs_<AGAINST>.json); plots beside"

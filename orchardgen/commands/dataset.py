@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from orchardgen import ids
+from orchardgen.commands.types import FiniteFloat, count
 from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.dataset")
@@ -102,10 +103,10 @@ def _default_task_index(task_index):
 @group.command("build")
 @click.argument("recipe")
 @click.option("--out", required=True, help="Dataset directory.")
-@click.option("--task-index", type=click.IntRange(min=0), help="This array task (default $SLURM_ARRAY_TASK_ID, else 0).")
-@click.option("--num-tasks", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--task-index", type=count(0, 10 ** 7), help="This array task (default $SLURM_ARRAY_TASK_ID, else 0).")
+@click.option("--num-tasks", type=count(1, 10 ** 7), default=1, show_default=True,
               help="Array size: task i runs planned tasks i, i+N, i+2N, …")
-@click.option("--jobs", "jobs_n", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--jobs", "jobs_n", type=count(1, 1024), default=1, show_default=True,
               help="Local render processes at once (threads are shared between them).")
 @click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "optix", "hip"]),
@@ -147,13 +148,13 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
 @click.argument("recipe")
 @click.option("--out", required=True, help="Dataset directory.")
 @click.option("--executor", type=click.Choice(["slurm", "local"]), default="slurm", show_default=True)
-@click.option("--array-size", type=click.IntRange(min=1), help="Array jobs (default: one per task, at most 1000).")
+@click.option("--array-size", type=count(1, 10 ** 7), help="Array jobs (default: one per task, at most 1000).")
 @click.option("--partition")
-@click.option("--cpus", type=click.IntRange(min=1), help="CPUs per array job.")
-@click.option("--gpus", type=click.IntRange(min=0), help="GPUs per array job.")
-@click.option("--time", "time_min", type=click.IntRange(min=1), help="Time limit per array job (minutes).")
-@click.option("--mem", "mem_gb", type=click.IntRange(min=1), help="Memory per array job (GB).")
-@click.option("--parallelism", type=click.IntRange(min=1), help="At most this many array jobs at once.")
+@click.option("--cpus", type=count(1, 4096), help="CPUs per array job.")
+@click.option("--gpus", type=count(0, 64), help="GPUs per array job.")
+@click.option("--time", "time_min", type=count(1, 525600), help="Time limit per array job (minutes).")
+@click.option("--mem", "mem_gb", type=count(1, 1 << 20), help="Memory per array job (GB).")
+@click.option("--parallelism", type=count(1, 10 ** 7), help="At most this many array jobs at once.")
 @click.option("--emit-sbatch", type=click.Path(dir_okay=False), help="Write a plain sbatch --array script instead.")
 @click.option("--wait", is_flag=True, help="Wait for the jobs and report their results.")
 @click.option("--trees", "trees_dir", type=click.Path(), help=_TREES_HELP)
@@ -234,7 +235,7 @@ def finalize_cmd(data, full) -> None:
 
 @group.command("validate")
 @click.argument("data")
-@click.option("--sample-every", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--sample-every", type=count(1, 10 ** 9), default=1, show_default=True,
               help="Check the decoded content of every k-th frame (files and checksums are always checked).")
 def validate_cmd(data, sample_every) -> None:
     """Footers, sha256, row counts, page checksums, per-frame sanity, split by tree. Exit 1 if anything is wrong."""
@@ -281,7 +282,7 @@ def info_cmd(data, as_json) -> None:
 @group.command("preview")
 @click.argument("data")
 @click.option("--out", required=True, help="Directory for contact sheets and index.html.")
-@click.option("--per-shard", type=click.IntRange(min=1), default=2, show_default=True,
+@click.option("--per-shard", type=count(1, 10000), default=2, show_default=True,
               help="Frames per shard to show.")
 def preview_cmd(data, out, per_shard) -> None:
     """Contact sheets (RGB | depth | labels) and an index.html gallery."""
@@ -316,7 +317,7 @@ def export_cmd(data, out, split, tree, camera_set, fmt) -> None:
 @group.command("rectify")
 @click.argument("data")
 @click.option("--out", required=True, help="Directory for the pinhole views (per-frame files).")
-@click.option("--fov-deg", type=float, default=90.0, show_default=True, help="Horizontal field of view.")
+@click.option("--fov-deg", type=FiniteFloat(lo=1, hi=179), default=90.0, show_default=True, help="Horizontal field of view.")
 @click.option("--width", type=click.IntRange(min=8, max=16384), help="Output width (default: the fisheye's).")
 @click.option("--height", type=click.IntRange(min=8, max=16384), help="Output height (default: the fisheye's).")
 @click.option("--split")

@@ -116,7 +116,7 @@ _run_options = _stacked(
     click.option("--checkpoint-kind", type=click.Choice(["auto", "metric", "relative"]),
                  help="An official .pth: metric or relative (released checkpoints cannot tell; auto reads a"
                       " training-script checkpoint as metric)."),
-    click.option("--max-depth", type=click.FloatRange(min=0, min_open=True),
+    click.option("--max-depth", type=FiniteFloat(lo=0, lo_open=True, hi=1000),
                  help="A metric .pth's max depth in metres (sigmoid × max depth; official default 20, vkitti 80)."),
     click.option("--split", help="Only this split (default: every frame)."),
     click.option("--device", default="cpu", show_default=True),

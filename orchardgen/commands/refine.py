@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from orchardgen.commands.types import parse_size, split_options
+from orchardgen.commands.types import count, from_field, parse_size, split_options
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.refine.config import RefineConfig
@@ -53,18 +53,18 @@ CONFIG_HELP = "A refiner configuration (configs/refine_default.toml documents ev
 @click.option("--model", type=click.Choice(choices_of(RefineConfig, "model")), help=_default("model"))
 @click.option("--arch", type=click.Choice(choices_of(RefineConfig, "arch")), help=ARCH_HELP + " " + _default("arch"))
 @click.option("--inputs", type=click.Choice(choices_of(RefineConfig, "inputs")), help=_default("inputs"))
-@click.option("--pairs", type=int, help=_default("pairs"))
+@click.option("--pairs", type=from_field(RefineConfig, "pairs"), help=_default("pairs"))
 @click.option("--fusion/--no-fusion", default=None, help=_default("fusion"))
-@click.option("--residual", type=float, help="0: positive output; r: input + r·tanh. " + _default("residual"))
+@click.option("--residual", type=from_field(RefineConfig, "residual"), help="0: positive output; r: input + r·tanh. " + _default("residual"))
 @click.option("--size", help="Working size WxH (multiples of 2**levels: 8 by default, 16 for the paper's four"
               " levels; and of 14 for dino). [default: "
               f"{RefineConfig.width}x{RefineConfig.height}, or --config's]")
 @click.option("--dino", help="tiny (random) or a local Dinov2 model directory. " + _default("dino"))
 @click.option("--target", type=click.Choice(choices_of(RefineConfig, "target")), help=_default("target"))
-@click.option("--epochs", type=int, help=_default("epochs"))
-@click.option("--patience", type=int, help=_default("patience"))
-@click.option("--lr", type=float, help=_default("lr"))
-@click.option("--seed", type=int, help=_default("seed"))
+@click.option("--epochs", type=from_field(RefineConfig, "epochs"), help=_default("epochs"))
+@click.option("--patience", type=from_field(RefineConfig, "patience"), help=_default("patience"))
+@click.option("--lr", type=from_field(RefineConfig, "lr"), help=_default("lr"))
+@click.option("--seed", type=from_field(RefineConfig, "seed"), help=_default("seed"))
 @click.option("--calib", help="calib.json (calibrate fit) to apply to the input depth first; its provenance (dataset,"
               " prediction set) is checked.")
 @click.option("--force", is_flag=True, help="Use a --calib made from another dataset or prediction set (warning).")
@@ -72,7 +72,7 @@ CONFIG_HELP = "A refiner configuration (configs/refine_default.toml documents ev
               help=SCORE_AT_HELP + " " + _default("score_at"))
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest/ exactly.")
 @click.option("--overwrite", is_flag=True, help="Replace the run in --out (its files are removed first).")
-@click.option("--max-steps", type=click.IntRange(min=1))
+@click.option("--max-steps", type=count(1))
 @split_options("RUN/config.json and RUN/summary.json (split_draw); --resume keeps the run's")
 def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, residual, size, dino, target, epochs,
               patience, lr, seed, calib, force, score_at, resume, overwrite, max_steps, split_seed, split_trees,
@@ -170,9 +170,9 @@ def _list(text, cast, what):
 @click.option("--pairs", help="e.g. 1,2 " + _default("pairs"))
 @click.option("--fusion", "fusions", help="on, off or on,off [default: on, or --config's]")
 @click.option("--seeds", help="e.g. 0,1,2 " + _default("seed"))
-@click.option("--epochs", type=int, help=_default("epochs"))
-@click.option("--patience", type=int, help=_default("patience"))
-@click.option("--lr", type=float, help=_default("lr"))
+@click.option("--epochs", type=from_field(RefineConfig, "epochs"), help=_default("epochs"))
+@click.option("--patience", type=from_field(RefineConfig, "patience"), help=_default("patience"))
+@click.option("--lr", type=from_field(RefineConfig, "lr"), help=_default("lr"))
 @click.option("--size", help=f"[default: {RefineConfig.width}x{RefineConfig.height}, or --config's]")
 @click.option("--dino", help="tiny (random: the table says NOT PRETRAINED) or a local Dinov2 model directory. "
               + _default("dino"))

@@ -31,7 +31,7 @@ def parse_resolution(value: str | None):
 @click.option("--out", required=True, help="Output directory for the frames.")
 @click.option("--camera-set", "camera_sets", multiple=True, help="Camera set to render (repeatable; default all).")
 @click.option("--resolution", help="Override the recipe's resolution, WIDTHxHEIGHT.")
-@click.option("--samples", type=click.IntRange(min=1), help="Cycles samples (default: the recipe's).")
+@click.option("--samples", type=click.IntRange(1, 65536), help="Cycles samples (default: the recipe's).")
 @click.option("--seed", type=click.IntRange(min=0, max=2**31 - 1), help="Scene seed (default: the recipe's).")
 @click.option("--material", help="Bark material (default: the recipe's).")
 @click.option("--texture-dir", type=click.Path(), help="Your own bark images (colour + normal map) instead.")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from orchardgen.commands.types import parse_size
+from orchardgen.commands.types import count, from_field, parse_size
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.selfsup.config import SelfsupConfig
@@ -40,12 +40,12 @@ def _size(text):
               f"{SelfsupConfig.height}, or --config's]")
 @click.option("--camera-set", "camera_sets", multiple=True, help="Camera sets that form sequences (repeat; default:"
               " every set, or --config's).")
-@click.option("--epochs", type=int, help=_default("epochs"))
-@click.option("--batch", type=int, help=_default("batch"))
-@click.option("--lr", type=float, help=_default("lr"))
-@click.option("--seed", type=int, help=_default("seed"))
+@click.option("--epochs", type=from_field(SelfsupConfig, "epochs"), help=_default("epochs"))
+@click.option("--batch", type=from_field(SelfsupConfig, "batch"), help=_default("batch"))
+@click.option("--lr", type=from_field(SelfsupConfig, "lr"), help=_default("lr"))
+@click.option("--seed", type=from_field(SelfsupConfig, "seed"), help=_default("seed"))
 @click.option("--resume", is_flag=True, help="Continue from RUN/latest (optimizer, schedule position, RNG).")
-@click.option("--max-steps", type=click.IntRange(min=1), help="Stop after this many steps (with a latest checkpoint).")
+@click.option("--max-steps", type=count(1), help="Stop after this many steps (with a latest checkpoint).")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, batch, lr, seed, resume, max_steps,
               device) -> None:

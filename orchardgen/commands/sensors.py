@@ -8,7 +8,7 @@ import click
 
 def sensor_options(f):
     """The options both commands share."""
-    f = click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+    f = click.option("--seed", type=click.IntRange(0, 2 ** 63 - 1), default=0, show_default=True,
                      help="Noise seed (each frame's noise is drawn from it, the frame and the sensor's name).")(f)
     f = click.option("--camera-set", "camera_sets", multiple=True,
                      help="Only these camera sets (repeatable; position ranges such as cam[0:4] allowed).")(f)

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import click
 
+from orchardgen.commands.types import count, from_field
 from orchardgen.errors import InputError
+from orchardgen.train.config import TrainConfig
 
 log = logging.getLogger("orchardgen.train")
 EXIT_RESUMABLE = 75  # = orchardgen.train.checkpoint.EXIT_RESUMABLE (kept here: --help must not import torch)
@@ -55,12 +57,12 @@ def check_device(device: str | None) -> None:
                    " hold the same tensors) gives its encoder.")
 @click.option("--init", type=click.Choice(["tiny"]), help="Start from a small random model (not pretrained).")
 @click.option("--resume", is_flag=True, help="Continue from RUN/latest exactly (optimizer, schedule, RNG, epoch).")
-@click.option("--max-steps", type=click.IntRange(min=1), help="Stop after this many steps (with a latest checkpoint).")
+@click.option("--max-steps", type=count(1), help="Stop after this many steps (with a latest checkpoint).")
 @click.option("--device", help="cpu or cuda (default: cuda when available).")
-@click.option("--split-seed", type=int, help="Re-draw the train/val trees with this seed (data.split_seed; one"
+@click.option("--split-seed", type=from_field(TrainConfig, "split_seed"), help="Re-draw the train/val trees with this seed (data.split_seed; one"
               " render serves every seed); the draw is recorded in RUN/run_config.json.")
-@click.option("--split-trees", type=int, help="With --split-seed: how many trees to draw (default all; 10 = 8 + 2).")
-@click.option("--val-fraction", type=float, help="With --split-seed: the validation share (default 0.2).")
+@click.option("--split-trees", type=from_field(TrainConfig, "split_trees"), help="With --split-seed: how many trees to draw (default all; 10 = 8 + 2).")
+@click.option("--val-fraction", type=from_field(TrainConfig, "val_fraction"), help="With --split-seed: the validation share (default 0.2).")
 def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, max_steps, device, split_seed,
               split_trees, val_fraction) -> None:
     """Fine-tune DA2 (metric head) with masked SiLog; writes best/ and latest/ checkpoints and metrics.

@@ -105,9 +105,9 @@ def import_lpy(files, out) -> None:
 @group.command("import-qsm")
 @click.argument("files", nargs=-1, required=True)
 @click.option("--out", required=True, help="Output directory for <tree_id>.json files.")
-@click.option("--spur-max-length", type=FiniteFloat(lo=0, lo_open=True), default=0.20, show_default=True,
+@click.option("--spur-max-length", type=FiniteFloat(lo=0, lo_open=True, hi=10), default=0.20, show_default=True,
               help="A terminal branch no longer than this (m) ...")
-@click.option("--spur-max-radius", type=FiniteFloat(lo=0, lo_open=True), default=0.008, show_default=True,
+@click.option("--spur-max-radius", type=FiniteFloat(lo=0, lo_open=True, hi=1), default=0.008, show_default=True,
               help="... and no thicker than this (m) is a spur.")
 def import_qsm(files, out, spur_max_length, spur_max_radius) -> None:
     """Import TreeQSM cylinder tables (17 numeric columns)."""
@@ -118,9 +118,9 @@ def import_qsm(files, out, spur_max_length, spur_max_radius) -> None:
 
 @group.command("generate")
 @click.option("--arch", required=True, type=click.Choice(["envy", "ufo", "tiny"]))
-@click.option("--count", type=click.IntRange(min=1), default=1, show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--start-index", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--count", type=click.IntRange(1, 100000), default=1, show_default=True)
+@click.option("--seed", type=click.IntRange(0, 2 ** 63 - 1), default=0, show_default=True)
+@click.option("--start-index", type=click.IntRange(0, 10 ** 7), default=0, show_default=True,
               help="Index of the first tree (tree i depends only on arch, seed and index).")
 @click.option("--out", required=True, help="Output directory; receives one <tree_id>.json per tree.")
 def generate(arch, count, seed, start_index, out) -> None:

@@ -3,6 +3,13 @@
 ``click.FloatRange`` lets ``nan`` through (every comparison with NaN is false) and ``inf`` too; these do not.
 The same checks are available for numbers read from files (:func:`finite`), so a calibration JSON and an
 option go through one rule.
+
+**Every numeric option has a range, stated once** (tests/test_trust.py walks every command): an option that
+overrides a configuration field takes its type from the field (:func:`from_field`: the field's ``lo``/``hi``,
+so the TOML key and the option share one range); any other option uses :func:`count` or
+:class:`FiniteFloat` with both bounds. Where a field states no upper bound, integers stop at
+:data:`INT_MAX` (64 bits: a larger number is refused, not an ``OverflowError``) and floats at
+:data:`FLOAT_MAX`. Click prints the range in ``--help``.
 """
 
 from __future__ import annotations
@@ -49,12 +56,14 @@ def finite(value, where: str, lo=None, hi=None, lo_open=False, hi_open=False, no
     return v
 
 
-class FiniteFloat(click.ParamType):
-    """A finite float, optionally bounded (``lo``/``hi``, open with ``lo_open``/``hi_open``), optionally non-zero."""
+class FiniteFloat(click.FloatRange):
+    """A finite float, optionally bounded (``lo``/``hi``, open with ``lo_open``/``hi_open``), optionally non-zero.
+    A click range type, so ``--help`` shows the range."""
 
     name = "number"
 
     def __init__(self, lo=None, hi=None, lo_open=False, hi_open=False, nonzero=False):
+        super().__init__(min=lo, max=hi, min_open=lo_open, max_open=hi_open)
         self.lo, self.hi, self.lo_open, self.hi_open, self.nonzero = lo, hi, lo_open, hi_open, nonzero
 
     def convert(self, value, param, ctx):
@@ -72,6 +81,64 @@ class FiniteFloat(click.ParamType):
 
     def __repr__(self) -> str:
         return f"FiniteFloat({_bounds(self.lo, self.hi, self.lo_open, self.hi_open) or 'any'})"
+
+
+INT_MAX = 2 ** 63 - 1
+FLOAT_MAX = 1e12
+
+
+def count(lo: int = 0, hi: int = INT_MAX) -> click.IntRange:
+    """A whole number from ``lo`` to ``hi`` (both stated: the option's documented range)."""
+    return click.IntRange(lo, hi)
+
+
+class _FieldMixin:
+    """Convert as click does, then check with the configuration's own rule (the same message as the TOML key)."""
+
+    def convert(self, value, param, ctx):
+        from orchardgen.config import _scalar_problem
+
+        try:
+            v = self.kind(value) if isinstance(value, str) else value
+        except (TypeError, ValueError, OverflowError):
+            self.fail(f"must be {'an integer' if self.kind is int else 'a number'}, got {value!r}"[:200], param, ctx)
+        why = _scalar_problem(self.kind, v, self.spec)
+        if why:
+            self.fail(why, param, ctx)
+        return v
+
+
+class _IntField(_FieldMixin, click.IntRange):
+    pass
+
+
+class _FloatField(_FieldMixin, click.FloatRange):
+    pass
+
+
+def from_field(cls, name: str):
+    """The click type of an option that overrides field ``name`` of configuration dataclass ``cls``: its range
+    is the field's (:func:`orchardgen.config.opt` ``lo``/``hi``/``lo_open``; an unbounded side stops at
+    :data:`INT_MAX` / :data:`FLOAT_MAX`), checked by the configuration's own rule, so the option and the TOML
+    key refuse a value with the same message."""
+    import dataclasses
+    import typing
+
+    from orchardgen.config import Spec
+
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    spec = f.metadata.get("config") or Spec()
+    kind = typing.get_type_hints(cls)[name]
+    args = [a for a in typing.get_args(kind) if a is not type(None)]
+    kind = args[0] if args else kind
+    if kind not in (int, float):
+        raise TypeError(f"{cls.__name__}.{name} is not a number field")
+    big = INT_MAX if kind is int else FLOAT_MAX
+    spec = dataclasses.replace(spec, lo=-big - (kind is int) if spec.lo is None else spec.lo,
+                               hi=big if spec.hi is None else spec.hi)
+    t = (_IntField if kind is int else _FloatField)(min=spec.lo, max=spec.hi, min_open=spec.lo_open)
+    t.kind, t.spec = kind, spec
+    return t
 
 
 def number_list(text: str, what: str, cast=float, lo=None, hi=None) -> tuple:
@@ -97,7 +164,7 @@ def split_options(recorded: str = "the output"):
     def deco(f):
         f = click.option("--val-fraction", type=FiniteFloat(lo=0, hi=1, lo_open=True, hi_open=True),
                          help="With --split-seed: the validation share (default 0.2).")(f)
-        f = click.option("--split-trees", type=click.IntRange(min=2),
+        f = click.option("--split-trees", type=count(2, 100000),
                          help="With --split-seed: how many trees to draw (default all; 10 = 8 + 2).")(f)
         f = click.option("--split-seed", type=click.IntRange(0, 2**31 - 1),
                          help="Re-draw the train/val trees with this seed (one render serves every seed; the"

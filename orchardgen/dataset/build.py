@@ -190,8 +190,7 @@ def claim_work(work: Path, task: dict) -> None:
             log.info(f"task {task['task_id']}: discarding frames in {work} rendered from another configuration")
         shutil.rmtree(work)
     if not (work / WORK_STAMP).is_file():
-        atomic.write_text(work / WORK_STAMP, json.dumps({"task_id": task["task_id"],
-                                                         "config_hash": task["config_hash"]}) + "\n")
+        atomic.write_json(work / WORK_STAMP, {"task_id": task["task_id"], "config_hash": task["config_hash"]}, None)
 
 
 def temp_owner(p: Path) -> str | None:
@@ -284,9 +283,9 @@ def record_failure(data_dir, task: dict, exc: BaseException) -> str:
     first = cause.splitlines()[0] if cause else type(exc).__name__
     p = failure_path(data_dir, task)
     try:
-        atomic.write_text(p, json.dumps({
+        atomic.write_json(p, {
             "task_id": task["task_id"], "error": cause, "traceback": "".join(traceback.format_exception(exc)),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": os.uname().nodename}, indent=1))
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": os.uname().nodename})
     except OSError as rec_exc:
         log.error(f"task {task['task_id']} failed: {first}; and its failure could not be recorded in {p}:"
                   f" {describe(rec_exc)}")

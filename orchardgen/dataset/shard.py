@@ -122,7 +122,7 @@ def write_sidecar(data_dir, task: dict, rows: int, extra: dict) -> dict:
         "seed": task["seed"],
         **extra,
     }
-    atomic.write_text(sidecar_path(data_dir, task), json.dumps(doc, indent=1) + "\n")
+    atomic.write_json(sidecar_path(data_dir, task), doc)
     return doc
 
 

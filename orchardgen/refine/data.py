@@ -19,7 +19,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from orchardgen.errors import InputError
 from orchardgen.dataset.select import require_pinhole_planar
 from orchardgen.frames import MASKS
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import io
 import itertools
-import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -92,7 +91,7 @@ def sweep(data_dir, out_dir, base: RefineConfig, models=None, inputs=None, pairs
     w.writeheader()
     w.writerows(rows)
     atomic.write_text(out / "sweep.csv", buf.getvalue())
-    atomic.write_text(out / "sweep.json", json.dumps(rows, indent=1))
+    atomic.write_json(out / "sweep.json", rows)
     at = "working size" if score_at == "working" else "full resolution"
     lines = []
     tiny = [r for r in rows if not r["pretrained"]]

@@ -92,6 +92,16 @@ def _read(path) -> dict:
             raise InputError(f"{path}: {key}: missing (not an L-Py tree metadata file?)")
         if not isinstance(doc[key], dict):
             raise InputError(f"{path}: {key}: must be an object")
+    for part, loc in doc["branch_locations"].items():
+        if not isinstance(loc, dict):
+            raise InputError(f"{path}: branch_locations.{part}: must be an object with start and end,"
+                             f" got {json.dumps(loc)[:60]}"[:300])
+    seed = doc.get("seed_value")
+    if isinstance(seed, bool) or not (seed is None or isinstance(seed, (int, str))
+                                      or (isinstance(seed, float) and math.isfinite(seed))):
+        raise InputError(f"{path}: seed_value: must be a whole number, a string or absent, got {seed!r}"[:300])
+    if isinstance(seed, int) and not -(2 ** 63) <= seed < 2 ** 64:
+        raise InputError(f"{path}: seed_value: must be a 64-bit integer, got {seed}"[:300])
     return doc
 
 

@@ -42,6 +42,12 @@ KIND_NAMES = {v: k for k, v in KINDS.items()}
 FRAME = {"origin": "trunk base", "up": "+z", "row": "+x"}
 #: Decimal places kept when writing coordinates and radii (0.1 µm).
 DECIMALS = 7
+#: Documented ranges (a tree is metres around its trunk base): every coordinate within ±MAX_COORD_M, every
+#: radius at most MAX_RADIUS_M, cylinder ids 64-bit integers. Sizes derived from a tree (meshes, scenes, the
+#: camera placement) then stay bounded; a coordinate of 1e30 is refused, not rendered.
+MAX_COORD_M = 1000.0
+MAX_RADIUS_M = 10.0
+ID_RANGE = (-(2 ** 63), 2 ** 63 - 1)
 
 
 @dataclass
@@ -171,7 +177,11 @@ def _vector3(path, fld: str, v) -> list[float]:
         raise InputError(f"{path}: {fld}: must be an array of 3 numbers, got {_describe(v)}")
     if len(v) != 3:
         raise InputError(f"{path}: {fld}: must have 3 components, got {len(v)}")
-    return [_finite_number(path, f"{fld}[{i}]", x) for i, x in enumerate(v)]
+    out = [_finite_number(path, f"{fld}[{i}]", x) for i, x in enumerate(v)]
+    for i, x in enumerate(out):
+        if abs(x) > MAX_COORD_M:
+            raise InputError(f"{path}: {fld}[{i}]: must be within ±{MAX_COORD_M:g} m of the trunk base, got {x:g}")
+    return out
 
 
 def _is_int(v) -> bool:
@@ -197,6 +207,9 @@ def from_document(doc, path="<memory>") -> Tree:
     for key in ("frame", "source"):
         if not isinstance(doc[key], dict):
             raise InputError(f"{path}: {key}: must be an object, got {_describe(doc[key])}")
+        hit = atomic.non_finite(doc[key], key)  # written again with the tree (JSON has no NaN)
+        if hit:
+            raise InputError(f"{path}: {hit[0]}: must be a finite number, got {hit[1]}")
     cyls = doc["cylinders"]
     if not isinstance(cyls, list):
         raise InputError(f"{path}: cylinders: must be an array, got {_describe(cyls)}")
@@ -226,8 +239,8 @@ def from_document(doc, path="<memory>") -> Tree:
         for key in ("id", "kind", "part", "parent", "start", "end", "radius_start", "radius_end"):
             if key not in c:
                 raise InputError(f"{path}: {at}.{key}: missing")
-        if not _is_int(c["id"]):
-            raise InputError(f"{path}: {at}.id: must be an integer, got {_describe(c['id'])}")
+        if not _is_int(c["id"]) or not ID_RANGE[0] <= c["id"] <= ID_RANGE[1]:
+            raise InputError(f"{path}: {at}.id: must be a 64-bit integer, got {_describe(c['id'])}"[:300])
         if c["id"] in index_of:
             raise InputError(f"{path}: {at}.id: duplicate id {c['id']} (also cylinders[{index_of[c['id']]}])")
         index_of[c["id"]] = i
@@ -239,15 +252,15 @@ def from_document(doc, path="<memory>") -> Tree:
             raise InputError(f"{path}: {at}.part: must be a string, got {_describe(c['part'])}")
         parts.append(c["part"])
         p = c["parent"]
-        if p is not None and not _is_int(p):
+        if p is not None and (not _is_int(p) or not ID_RANGE[0] <= p <= ID_RANGE[1]):
             raise InputError(f"{path}: {at}.parent: must be a cylinder id or null, got {_describe(p)}")
         parent_ids.append(p)
         start[i] = _vector3(path, f"{at}.start", c["start"])
         end[i] = _vector3(path, f"{at}.end", c["end"])
         for key, arr in (("radius_start", r0), ("radius_end", r1)):
             r = _finite_number(path, f"{at}.{key}", c[key])
-            if r <= 0:
-                raise InputError(f"{path}: {at}.{key}: must be > 0, got {_describe(c[key])}")
+            if r <= 0 or r > MAX_RADIUS_M:
+                raise InputError(f"{path}: {at}.{key}: must be > 0 and <= {MAX_RADIUS_M:g} m, got {_describe(c[key])}")
             arr[i] = r
         length = float(np.linalg.norm(end[i] - start[i]))
         if not length > 0:
@@ -303,7 +316,8 @@ def _cylinders_checked(cyls: list):
     parent = np.array([-1 if p is None else index_of[p] for p in parents], dtype=np.int64)
     kind = np.array([KINDS[k] for k in kinds], dtype=np.uint8)
     if not (np.isfinite(start).all() and np.isfinite(end).all() and np.isfinite(r0).all() and np.isfinite(r1).all()
-            and (r0 > 0).all() and (r1 > 0).all() and (np.sqrt(np.add.reduce((end - start) ** 2, axis=1)) > 0).all()
+            and (np.abs(start) <= MAX_COORD_M).all() and (np.abs(end) <= MAX_COORD_M).all()
+            and (r0 > 0).all() and (r1 > 0).all() and (r0 <= MAX_RADIUS_M).all() and (r1 <= MAX_RADIUS_M).all() and (np.sqrt(np.add.reduce((end - start) ** 2, axis=1)) > 0).all()
             and not (parent == np.arange(n)).any() and (kind == KINDS["trunk"]).any()):
         return None
     if not (parent < np.arange(n)).all():  # else every chain of parents descends: no cycle
@@ -377,7 +391,7 @@ def dumps(tree: Tree) -> str:
     line is what ``json.dumps`` makes of its record in :func:`to_document` (floats as ``repr``), written
     directly (one format per line, not one encoder call per record)."""
     doc = to_document_header(tree)
-    head = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
+    head = atomic.dumps(doc, f"tree {tree.tree_id}", indent=2, sort_keys=False)
     ids = tree.ids.tolist()
     parents = ["null" if p < 0 else str(ids[p]) for p in tree.parent.tolist()]
     nums = np.concatenate([tree.start, tree.end, tree.radius_start[:, None], tree.radius_end[:, None]], axis=1)
