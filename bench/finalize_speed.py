@@ -1,7 +1,8 @@
 """``dataset finalize`` over 7,600 stamped shards, with the stamps and with ``--full``, side by side (issue 33).
 
-The per-position set of bench/scale_plan.py (100 trees x 4 barks x 19 camera sets = 7,600 tasks of 18
-frames, 136,800 frames) is planned, and every task is finished without Blender: one task's 18 frames are
+The per-position set of bench/scale_plan.py (100 trees x 4 barks x 19 camera sets = 7,600 tasks; ``--frames
+one``, the default: one view at one height per set, 7,600 frames; ``--frames paper``: 6 heights x views c, l,
+r, 136,800 frames) is planned, and every task is finished without Blender: one task's frames are
 synthetic (random RGB, depth and labels at 24x16 with a valid K, pose and lens: the frames of
 tests/test_columns.py), written by the shard writer; each of the 7,600 tasks gets a shard of those rows under
 its own ids and a sidecar (bench/scale_plan.fabricate), and each shard is checked on its own and stamped as
@@ -13,7 +14,7 @@ its own ids and a sidecar (bench/scale_plan.fabricate), and each shard is checke
 
 each ``--repeat`` times, alternating, and the median of each is printed.
 
-    .venv/bin/python bench/finalize_speed.py [--trees 100] [--repeat 2] [--keep DIR]
+    .venv/bin/python bench/finalize_speed.py [--trees 100] [--frames one|paper] [--repeat 2] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ def synthetic_template(data: Path) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trees", type=int, default=100, help="trees (100: 7,600 tasks)")
+    ap.add_argument("--frames", choices=("one", "paper"), default="one", help="frames per shard: 1, or the paper's 18")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each finalize (median printed)")
     ap.add_argument("--keep", help="work in this directory and keep it (default: a temp dir, removed)")
     args = ap.parse_args()
@@ -75,7 +77,8 @@ def main() -> None:
     try:
         t0 = time.perf_counter()
         trees = sp.write_trees(work / "trees", args.trees)
-        scene = sp.per_position_scene(work / "scene.toml")
+        scene = sp.per_position_scene(work / "scene.toml", heights=[1.2] if args.frames == "one" else sp.HEIGHTS,
+                                      stereo=args.frames != "one")
         recipe = sp.per_position_recipe(work / "recipe.toml", scene)
         data = work / "data"
         build.prepare(recipe, data, trees_dir=trees)

@@ -70,7 +70,7 @@ def _set(d: Path, name: str) -> tuple[dict, dict]:
 
     ps = PredictionSet(d, name)
     arrays = {fid: a.copy() for t in ps._files for fid, a in ps.iter_task(t)}
-    man = {k: v for k, v in ps.manifest.items() if k != "generation"}
+    man = {k: v for k, v in ps.manifest.items() if k not in ("generation", "seconds_per_frame")}  # per run
     return arrays, man
 
 

@@ -164,7 +164,9 @@ def test_flipped_byte_in_a_depth_page_is_refused_by_every_reader(data, tmp_path,
         list(dataset.open(data).frames(columns=["depth"]))
     with pytest.raises(InputError, match="damaged shard"):
         list(dataset.open(data).rows(e))
-    fid = next(dataset.open(data).rows(e, ["frame_id"]))["frame_id"]
+    with pytest.raises(InputError, match="damaged shard"):  # even a column whose pages are intact: its sha256
+        next(dataset.open(data).rows(e, ["frame_id"]))
+    fid = json.loads(_sidecar_file(data, e["task_id"]).read_text())["frames"][0]
     with pytest.raises(InputError, match="damaged shard"):
         dataset.open(data).get(fid)
     _one_line(cli("calibrate", "fit", data, "--pred", "p", "--out", tmp_path / "bad.json"), p.name)

@@ -168,13 +168,16 @@ def test_refused_sensor_runs_leave_nothing_in_predictions(data, args):
 # ------------------------------------------------------------------ 8: every reader path verifies what it reads
 
 @pytest.mark.blender
-def test_sensors_refuse_a_stereo_shard_with_a_flipped_data_page_byte(data):
+@pytest.mark.parametrize("column", ["depth", "rgb"])
+def test_sensors_refuse_a_stereo_shard_with_a_flipped_data_page_byte(data, column):
+    """A byte flipped in a data page of a column the stereo pass reads (rgb: its page checksum) or does not read
+    (depth: the shard's sha256 against the manifest, or its stamp's unchanged file) stops the run, writing
+    nothing."""
     e = next(x for x in _man(data)["shards"] if x["camera_set"] == "box_stereo")
     p = data / e["path"]
-    col = next(c for c in ("rgb_png", "rgb_qoi", "rgb_zstd") if pq.ParquetFile(p).metadata.row_group(0).num_columns
-               and any(pq.ParquetFile(p).metadata.row_group(0).column(i).path_in_schema == c
-                       and pq.ParquetFile(p).metadata.row_group(0).column(i).total_compressed_size > 100
-                       for i in range(pq.ParquetFile(p).metadata.row_group(0).num_columns)))
+    names = [c.name for c in pq.ParquetFile(p).schema_arrow]
+    col = column if column in names else next(c for c in ("rgb_zstd", "rgb_qoi", "rgb_png")
+                                              if c in names and _chunk(p, c)[1] > 100)
     off, n = _chunk(p, col)
     _flip(p, off + n // 2)
     res = run_process("dataset", "sensors", data, "--sensor", "zed2i")

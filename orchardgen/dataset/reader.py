@@ -44,6 +44,7 @@ class Dataset:
         self.manifest = manifests.load(self.root)
         self.shards = self.manifest["shards"]
         self._index: dict[str, tuple[str, int]] | None = None
+        self._verified: set[str] = set()  # shards whose whole file was checked (validate.verify_file)
 
     @property
     def splits(self) -> dict[str, list[str]]:
@@ -106,6 +107,13 @@ class Dataset:
         """The entry's shard, opened with page-checksum verification (every page read is checked against the
         CRC written with it): a damaged file is a one-line :class:`InputError` naming it."""
         p = self.path(entry)
+        if entry["task_id"] not in self._verified and p.is_file():  # the pages not read are the manifest's too
+            from orchardgen.dataset.validate import verify_file
+
+            why = verify_file(self.root, entry)
+            if why:
+                raise InputError(f"{p}: damaged shard, not read: {why} (run `orchardgen dataset validate`)")
+            self._verified.add(entry["task_id"])
         try:
             return pq.ParquetFile(str(p), memory_map=True, page_checksum_verification=True)
         except FileNotFoundError:

@@ -290,8 +290,8 @@ def _write_stamp(data: Path, e: dict, stamp: dict) -> None:
 
 def stray_files(data: Path, listed: set[str]) -> list[str]:
     """What does not belong in a finished dataset: files under shards/ that the manifest does not list, temp
-    files of atomic writes anywhere (a killed writer's), staging folders of prediction sets (a killed or
-    running writer's) and task work folders. One line each."""
+    files of atomic writes anywhere (a killed writer's; not those of a task another process holds now) and
+    staging folders of prediction sets (a killed or running writer's). One line each."""
     from orchardgen.dataset.build import task_busy, temp_owner
 
     out = []
@@ -310,10 +310,7 @@ def stray_files(data: Path, listed: set[str]) -> list[str]:
     if staging.is_dir() and any(q.name != "lock" for q in staging.iterdir()):
         out.append("predictions/.staging~: prediction sets being written, or left by a killed writer"
                    f" ({', '.join(sorted(q.name for q in staging.iterdir() if q.name != 'lock'))[:200]})")
-    work = data / ".work"
-    if work.is_dir() and any(work.iterdir()):
-        out.append(f".work: work folders of unfinished tasks ({', '.join(sorted(q.name for q in work.iterdir()))[:200]})")
-    return out
+    return out  # .work/ holds the resumable frames of unfinished tasks: the build's own state, cleaned by it
 
 
 def verify_file(data_dir, e: dict) -> str | None:
@@ -329,9 +326,10 @@ def verify_file(data_dir, e: dict) -> str | None:
     if ident[2] != e["bytes"]:
         return f"{ident[2]} bytes, the manifest says {e['bytes']}"
     st = _read_stamp(data, e)
-    if (st is not None and st.get("shard_identity") == ident and st.get("checks") == CHECKS
-            and st.get("entry") == {k: e[k] for k in sorted(e)} and st.get("shard_sha256") == e["sha256"]):
-        return None
+    stamped = st.get("entry", {}) if st is not None else {}
+    if (st is not None and st.get("shard_identity") == ident and st.get("shard_sha256") == e["sha256"]
+            and all(stamped.get(k) == e[k] for k in ("path", "task_id", "bytes", "sha256"))):
+        return None  # a selected entry (rows kept, shots) is the same shard
     if shards.sha256_file(p) != e["sha256"]:
         return "sha256 differs from the manifest (corrupt or replaced)"
     return None
