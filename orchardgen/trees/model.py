@@ -239,8 +239,10 @@ def from_document(doc, path="<memory>") -> Tree:
         for key in ("id", "kind", "part", "parent", "start", "end", "radius_start", "radius_end"):
             if key not in c:
                 raise InputError(f"{path}: {at}.{key}: missing")
-        if not _is_int(c["id"]) or not ID_RANGE[0] <= c["id"] <= ID_RANGE[1]:
-            raise InputError(f"{path}: {at}.id: must be a 64-bit integer, got {_describe(c['id'])}"[:300])
+        if not _is_int(c["id"]):
+            raise InputError(f"{path}: {at}.id: must be an integer, got {_describe(c['id'])}")
+        if not ID_RANGE[0] <= c["id"] <= ID_RANGE[1]:
+            raise InputError(f"{path}: {at}.id: must be an integer within 64 bits, got {_describe(c['id'])}"[:300])
         if c["id"] in index_of:
             raise InputError(f"{path}: {at}.id: duplicate id {c['id']} (also cylinders[{index_of[c['id']]}])")
         index_of[c["id"]] = i
@@ -259,8 +261,10 @@ def from_document(doc, path="<memory>") -> Tree:
         end[i] = _vector3(path, f"{at}.end", c["end"])
         for key, arr in (("radius_start", r0), ("radius_end", r1)):
             r = _finite_number(path, f"{at}.{key}", c[key])
-            if r <= 0 or r > MAX_RADIUS_M:
-                raise InputError(f"{path}: {at}.{key}: must be > 0 and <= {MAX_RADIUS_M:g} m, got {_describe(c[key])}")
+            if r <= 0:
+                raise InputError(f"{path}: {at}.{key}: must be > 0, got {_describe(c[key])}")
+            if r > MAX_RADIUS_M:
+                raise InputError(f"{path}: {at}.{key}: must be <= {MAX_RADIUS_M:g} m, got {_describe(c[key])}")
             arr[i] = r
         length = float(np.linalg.norm(end[i] - start[i]))
         if not length > 0:
