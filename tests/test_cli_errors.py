@@ -157,7 +157,7 @@ def test_structured_and_complex_npy_for_predictions_import(ref, tmp_path):
 def test_npy_header_is_bounded_before_allocating(tmp_path):
     from numpy.lib import format as npformat
 
-    from orchardgen.depth.predictions import read_prediction_file
+    from orchardgen.depth.importers import read_map as read_prediction_file
 
     p = tmp_path / "huge.npy"
     with open(p, "wb") as fh:  # a header that claims 10^10 float32 values, and 16 bytes of data

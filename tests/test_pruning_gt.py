@@ -284,7 +284,7 @@ def test_coco_export_round_trips_through_pycocotools(pruning_render, pruning_dat
 
 def test_eval_by_part_diameter_and_cut_points(pruning_render, pruning_dataset, tmp_path, cli):
     from orchardgen.depth import by_part
-    from orchardgen.depth.predictions import import_dir
+    from orchardgen.depth.importers import import_dir
 
     _, got, _ = pruning_render
     offsets = {1: 0.02, 2: 0.01, 3: 0.005}  # trunk, branch, spur

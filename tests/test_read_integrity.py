@@ -324,7 +324,8 @@ def test_numeric_options_are_bounded_before_anything_runs(data, tmp_path, cli):
 def test_prediction_import_reads_each_shard_through_rows(data, tmp_path, monkeypatch):
     from orchardgen import dataset
     from orchardgen.dataset.reader import Dataset
-    from orchardgen.depth.predictions import PredictionSet, import_dir
+    from orchardgen.depth.importers import import_dir
+    from orchardgen.depth.predictions import PredictionSet
 
     src = tmp_path / "src"
     src.mkdir()

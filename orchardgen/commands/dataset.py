@@ -335,7 +335,7 @@ def rectify_cmd(data, out, fov_deg, width, height, split) -> None:
 @click.option("--split", help="Only this split (validation = val).")
 @click.option("--tree")
 @click.option("--camera-set")
-@click.option("--max-frames", type=click.IntRange(min=1), help="At most this many frames.")
+@click.option("--max-frames", type=count(1), help="At most this many frames.")
 @click.option("--pred", help="A prediction set to show beside the ground-truth depth.")
 @click.option("--spawn", is_flag=True, help="Open the recording in the Rerun viewer where one is installed.")
 def view_cmd(data, out, split, tree, camera_set, max_frames, pred, spawn) -> None:

@@ -20,7 +20,6 @@ For the ``keypoints`` task, the one keypoint's OKS sigma is ``info["coco_eval"][
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -119,6 +118,6 @@ def write_coco(ds, frames, out: Path) -> dict:
         "categories": [{**c, "supercategory": "tree", "keypoints": ["cut_point"], "skeleton": []}
                        for c in CATEGORIES],
     }
-    atomic.write_text(outp / "annotations.json", json.dumps(doc) + "\n")
+    atomic.write_json(outp / "annotations.json", doc, indent=None)
     return {"frames": len(images), "annotations": len(annotations), "skipped": skipped,
             "max_annotations_per_image": most}

@@ -21,12 +21,11 @@ reads it once ``OPENCV_IO_ENABLE_OPENEXR=1`` is set before ``import cv2``. Part 
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import numpy as np
 
-from orchardgen import vocab
+from orchardgen import atomic, vocab
 from orchardgen import frames as frames_mod
 from orchardgen import ids
 from orchardgen.dataset.export import put
@@ -109,7 +108,7 @@ def write_files(ds, frames, out: Path, depth_format: str = "tiff") -> dict:
                 add(kind, f".{kind}{suffix}", data)
             add("radius", ".radius.tiff", tiff_bytes(np.asarray(f["radius"], dtype=np.float32)))
         meta = {**f["meta"], "parts": f.get("parts")}
-        add("meta", ".json", (json.dumps(meta, indent=1) + "\n").encode())
+        add("meta", ".json", (atomic.dumps(meta, f"{fid}.json", indent=1) + "\n").encode())
         index.append({
             "frame_id": fid, "split": f["split"], "tree_id": f["tree_id"], "material": f["material"],
             "camera_set": f["camera_set"], "shot": int(f["shot"]), "view": f["view"], "group_id": f["group_id"],
@@ -125,5 +124,5 @@ def write_files(ds, frames, out: Path, depth_format: str = "tiff") -> dict:
            "label_ids": vocab.LABELS, "depth_format": {"format": depth_format, **depth,
                                                             "no_surface": 0},
            "box_size_m": ds.manifest.get("box_size_m"), "frames": index}
-    put(out / "index.json", (json.dumps(doc, indent=1) + "\n").encode())
+    put(out / "index.json", (atomic.dumps(doc, out / "index.json", indent=1) + "\n").encode())
     return {"frames": len(index)}

@@ -26,7 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from orchardgen import vocab
+from orchardgen import atomic, vocab
 from orchardgen import __version__
 from orchardgen import frames as frames_mod
 from orchardgen.dataset.export import hf_split
@@ -110,9 +110,9 @@ def _row(f) -> dict:
         row[name] = f.get(name)
     for name, _ in _MATRICES:
         row[name] = f.get(name)
-    row["camera_params"] = json.dumps(f.get("camera_params"), sort_keys=True)
-    row["parts"] = None if f.get("parts") is None else json.dumps(f["parts"])
-    row["meta_json"] = json.dumps(f["meta"], sort_keys=True)
+    row["camera_params"] = atomic.dumps(f.get("camera_params"), f"{f['frame_id']}: camera_params", sort_keys=True)
+    row["parts"] = None if f.get("parts") is None else atomic.dumps(f["parts"], f"{f['frame_id']}: parts")
+    row["meta_json"] = atomic.dumps(f["meta"], f"{f['frame_id']}: meta", sort_keys=True)
     row["_bytes"] = len(row["rgb"]) + len(row["labels"]) + sum(
         np.asarray(f[n]).nbytes for n, _ in _MAPS if f.get(n) is not None)
     return row

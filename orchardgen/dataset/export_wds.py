@@ -24,11 +24,11 @@ decoder.)
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from orchardgen import atomic
 from orchardgen import frames as frames_mod
 from orchardgen.dataset.export import hf_split, put
 from orchardgen.errors import InputError
@@ -85,7 +85,7 @@ def write_webdataset(ds, frames, out: Path, shard_frames: int = SHARD_FRAMES) ->
         tars = sorted(p.name for p in (out / split).glob(f"{split}-*.tar"))  # synced with the whole export
         index[split] = {"frames": counts[split], "shards": [f"{split}/{t}" for t in tars],
                         "pattern": f"{split}/{split}-{{000000..{len(tars) - 1:06d}}}.tar"}
-    put(out / "shards.json", (json.dumps({"schema": "orchardgen.export.webdataset/1",
+    put(out / "shards.json", (atomic.dumps({"schema": "orchardgen.export.webdataset/1",
                                           "dataset": ds.manifest.get("name"), "splits": index,
-                                          "conventions": frames_mod.CONVENTIONS}, indent=1) + "\n").encode())
+                                          "conventions": frames_mod.CONVENTIONS}, out / "shards.json", indent=1) + "\n").encode())
     return {"frames": sum(counts.values()), "splits": counts}
