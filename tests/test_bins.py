@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from orchardgen.learn.logs import read_epochs  # noqa: E402
+
 torch = pytest.importorskip("torch")
 
 from orchardgen.errors import InputError  # noqa: E402
@@ -267,7 +269,7 @@ def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_
     assert res.returncode == 0, res.stderr
     out = res.stdout + res.stderr
     assert "bins head (64 uniform bins" in out and "epoch 0 relative branch only" in out, out
-    history = json.loads((run / "metrics.json").read_text())
+    history = read_epochs(run)
     assert len(history) == 4 and history[-1]["train_loss"] < 0.8 * history[0]["train_loss"], history
     info = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
     assert info["head"] == "bins" and info["bins"] == 64

@@ -1,10 +1,11 @@
 """The layering, read off the source with ``ast`` (every import statement, function-level ones included,
 and ``importlib.import_module("...")`` with a literal name):
 
-* the core (every module under orchardgen/ outside render/, train/, refine/, selfsup/, commands/ and cli.py)
-  imports neither bpy nor torch, transformers, peft, nor orchardgen.render, .train, .refine, .selfsup or .commands;
-* render/ never imports torch (or transformers, peft); the torch stages train/, refine/ and selfsup/ never
-  import bpy (or orchardgen.render).
+* the core (every module under orchardgen/ outside render/, learn/, train/, refine/, selfsup/, commands/ and
+  cli.py) imports neither bpy nor torch, transformers, peft, nor orchardgen.render, .learn, .train, .refine,
+  .selfsup or .commands;
+* render/ never imports torch (or transformers, peft); the torch stages learn/ (the training skeleton), train/,
+  refine/ and selfsup/ never import bpy (or orchardgen.render); learn/ imports none of the stages it serves.
 """
 
 import ast
@@ -15,10 +16,11 @@ import pytest
 from tests.conftest import ROOT
 
 PKG = ROOT / "orchardgen"
-UPPER = ("render", "train", "refine", "selfsup", "commands")
+UPPER = ("render", "learn", "train", "refine", "selfsup", "commands")
 TORCH = ("torch", "transformers", "peft")
 CORE_BANNED = ("bpy", *TORCH, *(f"orchardgen.{p}" for p in UPPER))
-RULES = {"render": TORCH, **{k: ("bpy", "orchardgen.render") for k in ("train", "refine", "selfsup")}}
+RULES = {"render": TORCH, **{k: ("bpy", "orchardgen.render") for k in ("train", "refine", "selfsup")},
+         "learn": ("bpy", "orchardgen.render", "orchardgen.train", "orchardgen.refine", "orchardgen.selfsup")}
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:

@@ -14,6 +14,8 @@ import time
 import numpy as np
 import pytest
 
+from orchardgen.learn.logs import read_epochs  # noqa: E402
+
 torch = pytest.importorskip("torch")
 
 from tests.conftest import ROOT  # noqa: E402
@@ -100,12 +102,12 @@ def total_steps(base):
 def assert_same_run(a, b):
     from safetensors.torch import load_file
 
-    for name in ("latest/model.safetensors", "best.safetensors"):
+    for name in ("latest/model.safetensors", "best/model.safetensors"):
         x, y = load_file(str(a / name)), load_file(str(b / name))
         assert x.keys() == y.keys()
         for k in x:
             assert torch.equal(x[k], y[k]), (name, k)
-    assert json.loads((a / "metrics.json").read_text()) == json.loads((b / "metrics.json").read_text())
+    assert read_epochs(a) == read_epochs(b)
     sa, sb = (json.loads((r / "latest" / "train_state.json").read_text()) for r in (a, b))
     assert sa == sb and sa["step"] == total_steps(a) and sa["epoch"] == EPOCHS
 
@@ -168,9 +170,9 @@ def test_existing_run_refused_unless_resume_or_overwrite(ref, setup, cli_module,
 
 def test_history_and_selection_on_rmse(setup):
     _, base = setup
-    hist = json.loads((base / "metrics.json").read_text())
+    hist = read_epochs(base)
     summary = json.loads((base / "summary.json").read_text())
-    assert summary["select"] == "rmse" and summary["score_at"] == "working" and len(hist) == EPOCHS
+    assert summary["select"] == "rmse" and summary["record"]["score_at"] == "working" and len(hist) == EPOCHS
     for h in hist:
         for k in ("train_loss", "val_loss", "val_rmse_per_view", "val_rmse_pooled", "invalid_pixels",
                   "invalid_fraction", "val_selected", "best_epoch", "score_at"):
@@ -180,7 +182,7 @@ def test_history_and_selection_on_rmse(setup):
     best = min(hist, key=lambda h: h["val_rmse_per_view"])
     assert summary["best_epoch"] == best["epoch"] == hist[-1]["best_epoch"]
     assert summary["best_value"] == best["val_rmse_per_view"]
-    header = (base / "metrics.csv").read_text().splitlines()[0].split(",")
+    header = set(hist[0])
     assert {"val_rmse_per_view", "val_rmse_pooled", "invalid_fraction", "best_epoch"} <= set(header)
 
 
@@ -270,7 +272,7 @@ def test_validation_scores_invalid_refined_depth_at_the_floor(ref, inputs, score
 
 def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, cli_module, tmp_path):
     _, base = setup
-    hist = json.loads((base / "metrics.json").read_text())
+    hist = read_epochs(base)
     last = hist[-1]
     try:
         res = cli_module("refine", "predict", "--run", base, "--data", ref, "--name", "refine_resume_out", "--split",
@@ -279,7 +281,7 @@ def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, 
         doc = json.loads((ref / "predictions" / "refine_resume_out" / "predictions.json").read_text())
         work = doc["refine_score"]["val"]
         assert work["score_at"] == "working" and "working size" in res.output and "per view" in res.output
-        # The last epoch's validation, from the last weights; best.safetensors is the best epoch's.
+        # The last epoch's validation, from the last weights; best/ is the best epoch's.
         best = next(h for h in hist if h["epoch"] == last["best_epoch"])
         assert work["rmse_per_view"] == pytest.approx(best["val_rmse_per_view"], rel=1e-6)
         assert work["rmse_pooled"] == pytest.approx(best["val_rmse_pooled"], rel=1e-6)

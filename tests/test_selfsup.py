@@ -264,7 +264,7 @@ def test_a_short_run_lowers_abs_rel(seq, tmp_path, pose_kind):
     # which takes longer than this run; without, 48 steps find it (seeds 0-3 checked).
     kw = dict(flip=False, epochs=8) if pose_kind == "predicted" else {}
     s = train(seq, _cfg(poses=pose_kind, **kw), tmp_path / "run")
-    before, after = s["initial"], s["final"]
+    before, after = s["record"]["initial"], s["record"]["final"]
     assert after["photometric"] < before["photometric"]
     if pose_kind == "predicted":  # scale unknown: median-scaled
         assert after["abs_rel_median"] < 0.9 * before["abs_rel_median"], (before, after)
@@ -272,7 +272,7 @@ def test_a_short_run_lowers_abs_rel(seq, tmp_path, pose_kind):
     else:  # metric scale from the rendered poses: unscaled
         assert after["abs_rel"] < 0.3 * before["abs_rel"], (before, after)
         assert after["abs_rel"] < 0.15
-    assert (tmp_path / "run" / "best.safetensors").is_file() and (tmp_path / "run" / "latest").is_dir()
+    assert (tmp_path / "run" / "best" / "model.safetensors").is_file() and (tmp_path / "run" / "latest").is_dir()
 
 
 def test_cli_train_predict_eval_with_gt_poses(seq, tmp_path, cli):
@@ -281,7 +281,7 @@ def test_cli_train_predict_eval_with_gt_poses(seq, tmp_path, cli):
     run = tmp_path / "run"
     res = cli("selfsup", "train", "--data", seq, "--out", run, "--config", conf, "--poses", "gt", "--size", "64x48")
     assert res.exit_code == 0, res.output
-    assert "AbsRel" in res.output and json.loads((run / "config.json").read_text())["poses"] == "gt"
+    assert "AbsRel" in res.output and json.loads((run / "run_config.json").read_text())["config"]["poses"] == "gt"
     res = cli("selfsup", "train", "--data", seq, "--out", run, "--config", conf)
     assert res.exit_code == 2 and "already holds a run" in res.stderr
     res = cli("selfsup", "predict", "--data", seq, "--run", run, "--name", "ss", "--split", "val")

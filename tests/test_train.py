@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+from orchardgen.learn.logs import read_epochs  # noqa: E402
+
 torch = pytest.importorskip("torch")
 
 from orchardgen.train import losses  # noqa: E402
@@ -133,7 +135,7 @@ def test_few_steps_lower_the_loss(ref, tmp_path):
     from safetensors.torch import load_file
 
     model.load_state_dict(load_file(str(tmp_path / "run" / "latest" / "model.safetensors")))
-    history = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    history = read_epochs(tmp_path / "run")
     assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"], history
     assert loss_of(model) < 0.7 * before
 
@@ -155,7 +157,7 @@ def test_resume_2_plus_2_equals_4(ref, tmp_path):
         assert torch.equal(a[k], b[k]), k
     sa = json.loads((tmp_path / "a" / "latest" / "train_state.json").read_text())
     sb = json.loads((tmp_path / "b" / "latest" / "train_state.json").read_text())
-    assert sa["global_step"] == sb["global_step"] == 4 and sa["scheduler"] == sb["scheduler"]
+    assert sa["step"] == sb["step"] == 4 and sa["stage"]["scheduler"] == sb["stage"]["scheduler"]
 
 
 def test_lora_trainable_count_and_merged_equivalence():
@@ -190,10 +192,11 @@ def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "NOT pretrained" in res.stdout
     for f in ("best/config.json", "best/model.safetensors", "best/orchardgen.json", "latest/model.safetensors",
-              "metrics.csv", "metrics.json", "metrics.png", "summary.json"):
+              "epochs.jsonl", "steps.jsonl", "run_config.json", "summary.json"):
         assert (run / f).is_file(), f
+    assert list((run / "tb").iterdir())  # TensorBoard event files
     assert not list(run.rglob("*.bin")) and not list(run.rglob("*.pt"))  # safetensors, no pickle
-    assert len((run / "metrics.csv").read_text().splitlines()) == 3
+    assert len(read_epochs(run)) == 2
     res = run_process("predict", "--data", ref, "--run", run, "--name", "ft", "--split", "val", "--input-size", "56",
                       env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"})
     assert res.returncode == 0, res.stderr
@@ -221,8 +224,8 @@ def test_ddp_two_process_gloo_smoke(ref, tmp_path):
                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.loads((run / "summary.json").read_text())
-    assert doc["global_step"] == 2
-    assert json.loads((run / "run_config.json").read_text())["world_size"] == 2
+    assert doc["step"] == 2
+    assert json.loads((run / "run_config.json").read_text())["record"]["world_size"] == 2
 
 
 def test_lite_fpn_head_shapes_params_and_lora():

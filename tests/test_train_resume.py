@@ -11,6 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from orchardgen.learn.logs import read_epochs  # noqa: E402
+
 torch = pytest.importorskip("torch")
 
 from tests.conftest import ROOT  # noqa: E402
@@ -84,11 +86,11 @@ def assert_same_run(a, b):
         assert x.keys() == y.keys()
         for k in x:
             assert torch.equal(x[k], y[k]), (sub, k)
-    ha, hb = (json.loads((r / "metrics.json").read_text()) for r in (a, b))
+    ha, hb = (read_epochs(r) for r in (a, b))
     assert [{k: v for k, v in h.items() if k != "seconds"} for h in ha] == \
            [{k: v for k, v in h.items() if k != "seconds"} for h in hb]
     sa, sb = (json.loads((r / "latest" / "train_state.json").read_text()) for r in (a, b))
-    assert sa["global_step"] == sb["global_step"] == STEPS and sa["scheduler"] == sb["scheduler"]
+    assert sa["step"] == sb["step"] == STEPS and sa["stage"]["scheduler"] == sb["stage"]["scheduler"]
 
 
 def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli_module, tmp_path):
@@ -101,7 +103,7 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
     assert proc.returncode == -signal.SIGKILL
     assert not (run / "summary.json").exists()  # it really was cut short
     d = run / "latest" if (run / "latest").is_dir() else run / ".old-latest"  # a kill between two renames
-    assert json.loads((d / "train_state.json").read_text())["global_step"] < STEPS
+    assert json.loads((d / "train_state.json").read_text())["step"] < STEPS
     res = cli_module("train", "--data", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
                      "--resume")
     assert res.exit_code == 0, res.output
@@ -123,7 +125,7 @@ def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tm
     assert "SIGTERM" in err and "--resume" in err
     summary = json.loads((run / "summary.json").read_text())
     state = json.loads((run / "latest" / "train_state.json").read_text())
-    assert summary["stopped"] == "sigterm" and 1 <= state["global_step"] == summary["global_step"] < STEPS
+    assert summary["stopped"] == "sigterm" and 1 <= state["step"] == summary["step"] < STEPS
     res = cli_module("train", "--data", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
                      "--resume")
     assert res.exit_code == 0, res.output
@@ -133,7 +135,7 @@ def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tm
 
 def test_history_and_selection_on_rmse(setup):
     _, base = setup
-    hist = json.loads((base / "metrics.json").read_text())
+    hist = read_epochs(base)
     summary = json.loads((base / "summary.json").read_text())
     assert summary["select"] == "rmse" and len(hist) == 2
     for h in hist:
@@ -145,7 +147,7 @@ def test_history_and_selection_on_rmse(setup):
     assert summary["best_epoch"] == best["epoch"] == hist[-1]["best_epoch"]
     info = json.loads((base / "best" / "orchardgen.json").read_text())
     assert info["model_info"]["epoch"] == best["epoch"] and info["val"]["select"] == "rmse"
-    header = (base / "metrics.csv").read_text().splitlines()[0].split(",")
+    header = set(hist[0])
     assert {"val_rmse_per_image", "val_rmse_pooled", "invalid_fraction", "best_epoch"} <= set(header)
 
 

@@ -73,14 +73,14 @@ CONFIG_HELP = "A refiner configuration (configs/refine_default.toml documents ev
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest/ exactly.")
 @click.option("--overwrite", is_flag=True, help="Replace the run in --out (its files are removed first).")
 @click.option("--max-steps", type=click.IntRange(min=1))
-@split_options("RUN/config.json and RUN/summary.json (split_draw); --resume keeps the run's")
+@split_options("RUN/run_config.json and RUN/summary.json (split_draw); --resume keeps the run's")
 def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, residual, size, dino, target, epochs,
               patience, lr, seed, calib, force, score_at, resume, overwrite, max_steps, split_seed, split_trees,
               val_fraction) -> None:
     """Train a refiner (SiLog summed over the views; Adam or AdamW with warm-up, clipping, early stopping).
-    The trainable and frozen parameter counts are printed when it starts and kept in RUN/config.json.
+    The trainable and frozen parameter counts are printed when it starts and kept in RUN/run_config.json.
 
-    best.safetensors is the epoch with the lowest validation `select` (default rmse: RMSE over the target
+    best/ is the epoch with the lowest validation `select` (default rmse: RMSE over the target
     mask, per view then averaged, scored as --score-at says). latest/ is saved at every epoch's end and every
     checkpoint_every steps. On SIGTERM (SLURM's warning before a kill) the run saves latest/ at the end of
     the current step and exits with status 75 (EX_TEMPFAIL): rerun with --resume. An --out that already
@@ -110,11 +110,11 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
         refine_train.clear_run(out)
     s = refine_train.train(data, cfg, out, resume=resume, max_steps=max_steps,
                            split_draw=_draw(split_seed, split_trees, val_fraction))
-    best = s.get("best_value")
-    best = "none" if best is None else f"{best:.4f} (epoch {s.get('best_epoch')})"
-    click.echo(f"{s['stopped']}: {s['step']} steps; best validation {s.get('select', cfg.select)} {best}"
-               f" ({s.get('score_at', cfg.score_at)} size); {s['trainable_parameters']:,} trainable parameters"
-               f" ({s.get('frozen_parameters', 0):,} frozen); wrote {out}")
+    best = s["best_value"]
+    best = "none" if best is None else f"{best:.4f} (epoch {s['best_epoch']})"
+    click.echo(f"{s['stopped']}: {s['step']} steps; best validation {s['select']} {best}"
+               f" ({s['record']['score_at']} size); {s['trainable_parameters']:,} trainable parameters"
+               f" ({s['record']['frozen_parameters']:,} frozen); wrote {out}")
     if s["stopped"] == "sigterm":
         raise SystemExit(EXIT_RESUMABLE)
 
@@ -191,7 +191,7 @@ def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions
               dino, calib, force, mask, score_at, resume, overwrite, split_seed, split_trees, val_fraction) -> None:
     """The ablation grid over seeds: validation RMSE per view and pooled per configuration (like the paper's
     Table 15). --arch, --lr, --epochs, --patience, --size, --dino and --calib reach every run (its
-    config.json); a grid with a DINOv2 refiner on the tiny random encoder says NOT PRETRAINED in its table.
+    run_config.json); a grid with a DINOv2 refiner on the tiny random encoder says NOT PRETRAINED in its table.
     A SIGTERM saves the running run and exits with status 75: rerun with --resume."""
     import logging
     from pathlib import Path

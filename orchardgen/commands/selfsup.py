@@ -51,8 +51,8 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
               device) -> None:
     """Train depth and pose networks by view synthesis (photometric loss with per-pixel minimum and auto-mask,
     edge-aware smoothness; AdamW, cosine schedule); validation scores depth against the rendered ground truth
-    (AbsRel unscaled and median-scaled) and poses (ATE/RPE). Writes best.safetensors, latest/, summary.json.
-    On SIGTERM it saves latest/ and exits with status 75: rerun with --resume."""
+    (AbsRel unscaled and median-scaled) and poses (ATE/RPE). Writes best/, latest/ (every epoch), summary.json;
+    early stopping after `patience` epochs. On SIGTERM it saves latest/ and exits with status 75: rerun with --resume."""
     from orchardgen.dataset import manifest
     from orchardgen.selfsup import config as configs
 
@@ -72,7 +72,7 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
     from orchardgen.selfsup.train import train
 
     s = train(data, cfg, out, resume=resume, max_steps=max_steps, device=device)
-    f, i = s["final"], s["initial"]
+    f, i = s["record"]["final"], s["record"]["initial"]
     if f and i:
         key = "abs_rel" if cfg.poses == "gt" else "abs_rel_median"
         what = "AbsRel" if cfg.poses == "gt" else "median-scaled AbsRel"
@@ -82,9 +82,9 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
             p = f["pose"]
             click.echo(f"validation poses: ATE {p['ate_m']:.4f} m (scale-aligned), RPE {p['rpe_trans_m']:.4f} m,"
                        f" {p['rpe_rot_deg']:.3f} deg over {p['steps']} steps")
-    click.echo(f"{s['stopped']}: {s['step']} steps, depth {s['parameters']['depth']:,} + pose"
-               f" {s['parameters']['pose']:,} parameters; wrote {out}")
-    if s["stopped"] == "signal":
+    n = s["record"]["parameters"]
+    click.echo(f"{s['stopped']}: {s['step']} steps, depth {n['depth']:,} + pose {n['pose']:,} parameters; wrote {out}")
+    if s["stopped"] == "sigterm":
         raise SystemExit(EXIT_RESUMABLE)
 
 

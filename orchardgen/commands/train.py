@@ -100,13 +100,13 @@ def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, ma
         if world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
     if int(os.environ.get("RANK", "0")) == 0:
-        m = s["model_info"]
+        m = s["record"]["model_info"]
         best = "none" if s["best_value"] is None else f"{s['best_value']:.4f} (epoch {s['best_epoch']})"
-        click.echo(f"{s['stopped']}: {s['global_step']} steps, {s['epoch']} epochs; best validation"
+        click.echo(f"{s['stopped']}: {s['step']} steps, {s['epoch']} epochs; best validation"
                    f" {s['select']} {best};"
                    f" {s['trainable_parameters']:,}/{s['parameters']:,} parameters trained; model"
                    f" {'pretrained' if m.get('pretrained') else 'NOT pretrained (random init)'}: {m['source']}")
-        wrote = [run / "latest"] if s["stopped"] == "sigterm" else [run / "best", run / "latest", run / "metrics.csv"]
+        wrote = [run / "latest"] if s["stopped"] == "sigterm" else [run / "best", run / "latest", run / "epochs.jsonl"]
         click.echo(f"wrote {', '.join(map(str, wrote))}")
         log.debug(json.dumps(s["history"]))
     if s["stopped"] == "sigterm":

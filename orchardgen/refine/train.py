@@ -4,25 +4,21 @@ Loss: SiLog summed over the views of a group, on the target mask within the dept
 ``batch_size`` groups: the mean over its groups). Adam or AdamW (``optimizer``, ``weight_decay``) with a
 linear warm-up (``warmup_steps`` optimizer steps, or ``warmup_epochs`` epochs) and gradient clipping. The
 architecture is ``arch``'s (:func:`build`); the trainable and frozen parameter counts are logged when a run
-starts and recorded in ``config.json`` (``parameters``) and the summary. A run directory holds:
+starts and recorded in ``run_config.json`` (``parameters``) and the summary.
 
-* ``config.json`` (the :class:`RefineConfig`), ``summary.json`` and the history, ``metrics.json`` and
-  ``metrics.csv``: one row an epoch with the training loss, the validation loss, RMSE and AbsRel over the
-  target mask **per view then averaged** (``*_per_view``, the headline) and **pixel-pooled**
-  (``*_pooled``), ``invalid_pixels`` and ``invalid_fraction`` (refined depths ≤ 0 or non-finite are scored
-  at :data:`orchardgen.depth.metrics.FLOOR_M` and counted), ``score_at``, the selected value and the best
-  epoch so far. Every validation view is scored once, as its group's target, on every masked pixel with
-  positive finite ground truth: at the working size against nearest-resized ground truth (``score_at =
-  "working"``, the seed's protocol) or at the frame's resolution with the refined map upsampled by nearest
-  neighbour (``"full"``);
-* ``best.safetensors``: the weights of the epoch with the lowest ``select`` value (default ``rmse``: the
-  validation RMSE per view); early stopping counts epochs without a better value;
-* ``latest/`` (:mod:`orchardgen.train.checkpoint`: weights, optimizer, RNG, counters), saved at the end of
-  every epoch, every ``checkpoint_every`` steps (0 = off), at the end of the run and on SIGTERM at the next
-  step's end (the run then stops with ``stopped = "sigterm"``; the command exits with
-  :data:`checkpoint.EXIT_RESUMABLE`), written beside it and swapped in by renames. ``--resume`` continues
-  exactly where it stopped, mid-epoch included: the consumed groups of the epoch are left out without
-  decoding the shards whose groups were all among them (:meth:`GroupPlan.stream`).
+The loop, the checkpoints, ``--resume`` (only ``epochs``, ``patience`` and ``checkpoint_every`` may change)
+and the run folder are the skeleton's (:mod:`orchardgen.learn`); what is the refiner's own: the model, the
+batches (view groups through the shuffle buffer: on resume the consumed groups of the epoch are left out
+without decoding the shards whose groups were all among them, :meth:`GroupPlan.stream`), the loss and the
+validation. The history (``epochs.jsonl``, and in the summary) has one row an epoch with the training loss,
+the validation loss, RMSE and AbsRel over the target mask **per view then averaged** (``*_per_view``, the
+headline) and **pixel-pooled** (``*_pooled``), ``invalid_pixels`` and ``invalid_fraction`` (refined depths ≤ 0
+or non-finite are scored at :data:`orchardgen.depth.metrics.FLOOR_M` and counted), ``score_at``, the selected
+value and the best epoch so far. Every validation view is scored once, as its group's target, on every masked
+pixel with positive finite ground truth: at the working size against nearest-resized ground truth
+(``score_at = "working"``, the seed's protocol) or at the frame's resolution with the refined map upsampled by
+nearest neighbour (``"full"``). ``best/model.safetensors`` holds the weights of the epoch with the lowest
+``select`` value (default ``rmse``: the validation RMSE per view).
 
 A directory that already holds a run is refused unless resumed (:func:`clear_run` empties it for
 ``--overwrite``).
@@ -30,29 +26,25 @@ A directory that already holds a run is refused unless resumed (:func:`clear_run
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import shutil
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from orchardgen import atomic
 from orchardgen.errors import InputError
+from orchardgen.learn import loop as fit, run as runs
+from orchardgen.learn.loop import Learner
 from orchardgen.refine.config import RESUMABLE_CHANGES, SELECT, RefineConfig, from_run
 from orchardgen.refine.data import MASK_NAMES, GroupPlan, view_groups
 from orchardgen.refine.models import (DinoRGBDRefiner, PaperDinoRefiner, PaperStereoUNet, StereoUNet,
                                       parameter_counts, tiny_dino)
-from orchardgen.train import checkpoint
 from orchardgen.train.losses import silog
 
 log = logging.getLogger("orchardgen.refine")
-#: What a run directory holds (``--overwrite`` removes these and nothing else).
-RUN_FILES = ("config.json", "best.safetensors", "latest", ".old-latest", ".tmp-latest", "summary.json",
-             "metrics.json", "metrics.csv")
+STAGE = "refine"
 
 
 def build(cfg: RefineConfig):
@@ -164,61 +156,17 @@ def validate(model, data_dir, cfg: RefineConfig, entries=None) -> dict:
 
 
 def holds_run(run: Path) -> bool:
-    return any((run / name).exists() for name in ("config.json", "best.safetensors", "latest", ".old-latest"))
+    return runs.holds_run(Path(run))
 
 
 def clear_run(run_dir) -> None:
-    """Remove what a run directory holds (:data:`RUN_FILES`), for ``--overwrite``; other files stay."""
-    run = Path(run_dir)
-    for name in RUN_FILES:
-        p = run / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
-
-
-def _check_resumable(run: Path, cfg: RefineConfig) -> None:
-    try:
-        was = json.loads((run / "config.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return  # latest/ alone decides (its absence is the error)
-    if not isinstance(was, dict):
-        return
-    now = asdict(cfg)
-    for key, value in now.items():
-        if key in RESUMABLE_CHANGES or key not in was:
-            continue
-        old = list(was[key]) if isinstance(was[key], (list, tuple)) else was[key]
-        new = list(value) if isinstance(value, (list, tuple)) else value
-        if old != new:
-            raise InputError(f"--resume: {run} was started with {key} = {old!r}, the configuration gives {new!r};"
-                             " resume with the run's settings (only epochs, patience and checkpoint_every may"
-                             " change) or use --overwrite")
-
-
-def _save_latest(run: Path, model, opt, state: dict) -> None:
-    tmp = checkpoint.fresh_dir(run / ".tmp-latest")
-    checkpoint.save_state(tmp, model, opt, state)
-    checkpoint.swap_dir(tmp, run / "latest")
-
-
-def _save_best(run: Path, model) -> None:
-    from safetensors.torch import save_file
-
-    with atomic.atomic_path(run / "best.safetensors") as tmp:
-        save_file({k: t.detach().contiguous() for k, t in model.state_dict().items()}, str(tmp))
-
-
+    """Remove what a run directory holds (:data:`orchardgen.learn.run.RUN_FILES`), for ``--overwrite``."""
+    runs.clear(Path(run_dir))
 
 
 def split_of_run(run_dir) -> dict | None:
-    """The split draw a run was trained on (``config.json``'s ``split_draw``; None: a run from before it)."""
-    try:
-        doc = json.loads((Path(run_dir) / "config.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        return None
-    d = doc.get("split_draw") if isinstance(doc, dict) else None
+    """The split draw a run was trained on (``run_config.json``'s ``split_draw``)."""
+    d = runs.read_config(Path(run_dir), STAGE).record.get("split_draw")
     return d if isinstance(d, dict) else None
 
 
@@ -229,13 +177,62 @@ def _draw_options(record: dict | None) -> dict:
     return {k: record.get(k) for k in ("split_seed", "split_trees", "val_fraction")}
 
 
+class RefineLearner(Learner):
+    """The refiner's part of the training loop: view groups through a shuffle buffer, SiLog, warm-up, clipping."""
+
+    stage = STAGE
+    log = log
+    resumable = RESUMABLE_CHANGES
+
+    def __init__(self, model, opt, cfg: RefineConfig, params, plan, data_dir, val_entries):
+        super().__init__(model, opt, cfg)
+        self.select_key = SELECT[cfg.select]
+        self.params, self.plan, self.data_dir, self.val_entries = params, plan, data_dir, val_entries
+        self.n_groups = len(plan)
+        self.spe = -(-self.n_groups // cfg.batch_size)  # the last batch of an epoch may be smaller
+
+    def steps_in_epoch(self, epoch: int) -> int:
+        return self.spe
+
+    def batches(self, epoch: int, skip: int):
+        rng = np.random.default_rng(np.random.SeedSequence(self.cfg.seed, spawn_key=(epoch,)))
+        batch = []
+        for g in self.plan.stream(rng, skip=min(skip * self.cfg.batch_size, self.n_groups)):  # consumed: left out
+            batch.append(g)
+            if len(batch) == self.cfg.batch_size:
+                yield batch
+                batch = []
+        if batch:
+            yield batch
+
+    def train_step(self, groups, state) -> float:
+        cfg = self.cfg
+        for group in self.opt.param_groups:  # linear warm-up
+            group["lr"] = lr_at(cfg, state.step, self.spe)
+        rgb, d, gt, masks = _batch(groups)
+        loss = group_loss(self.model(rgb, d), gt, masks, cfg)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, cfg.clip)
+        self.opt.step()
+        return float(loss.detach())
+
+    def validate(self, epoch: int) -> dict:
+        return validate(self.model, self.data_dir, self.cfg, self.val_entries)
+
+    def describe(self, row: dict) -> str:
+        return (f"train loss {row['train_loss']:.4f}, val loss {row['val_loss']:.4f}, val RMSE per view"
+                f" {row['val_rmse_per_view']:.4f} m (pooled {row['val_rmse_pooled']:.4f} m, {self.cfg.score_at}"
+                f" size), invalid {row['invalid_pixels']}/{row['val_pixels']}")
+
+
 def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps: int | None = None,
           split_draw: dict | None = None) -> dict:
     """Train; returns the summary (also RUN/summary.json). ``max_steps``: stop after that many optimizer
     steps of this call (with a latest checkpoint). SIGTERM stops the run at the end of the current step after
     saving ``latest/``: the summary says ``stopped = "sigterm"``. ``split_draw``: the trees re-drawn at read
     time (``split_seed``, ``split_trees``, ``val_fraction``: :func:`orchardgen.calib.fit.split_entries`),
-    recorded in ``config.json`` and the summary (``split_draw``); a resumed run keeps its draw."""
+    recorded in ``run_config.json`` and the summary (``split_draw``); a resumed run keeps its draw."""
     from orchardgen.calib.fit import split_entries
 
     cfg.check()
@@ -246,13 +243,13 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     if not resume and holds_run(run):
         raise InputError(f"--out: {run} already holds a refinement run; use --resume to continue it or --overwrite"
                          " to replace it")
+    was = None
     if resume:
-        _check_resumable(run, cfg)
-        was = split_of_run(run)
+        was = runs.check_resume(run, STAGE, asdict(cfg), RESUMABLE_CHANGES).record.get("split_draw")
         if was is not None and not any(v is not None for v in (split_draw or {}).values()):
             split_draw = _draw_options(was)  # resumed on its own draw
     by_split, draw = split_entries(data_dir, (cfg.train_split, cfg.val_split), split_draw)
-    if resume and was is not None and was != draw:
+    if was is not None and was != draw:
         how = "the manifest's split" if was.get("split_seed") is None else f"--split-seed {was['split_seed']}"
         raise InputError(f"--resume: {run} was trained on {how} (trees {was.get('trees')}), these options give"
                          f" {draw['trees']}; resume with the run's"
@@ -264,137 +261,26 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     log.info(f"refiner {cfg.arch} {cfg.model} ({cfg.inputs}, {2 * cfg.pairs} views, fusion"
              f" {'on' if cfg.fusion else 'off'}): {counts['trainable']:,} trainable parameters,"
              f" {counts['frozen']:,} frozen")
-    opt = make_optimizer(cfg, params)
-    state = {"epoch": 0, "step_in_epoch": 0, "groups_in_epoch": 0, "step": 0, "select": cfg.select, "best": None,
-             "best_epoch": None, "bad": 0, "history": [], "epoch_loss_sum": 0.0, "stopped": None}
-    if resume:
-        doc = checkpoint.load_state(checkpoint.latest_dir(run), model, opt)
-        doc.pop("optimizer", None)
-        was = doc.get("select", "silog")  # runs from before the key selected on the validation loss
-        if was != cfg.select:
-            raise InputError(f"--resume: {run} selects best on {was}, the configuration on {cfg.select};"
-                             f" set select = \"{was}\" to resume it")
-        state.update(doc)
-        if "groups_in_epoch" not in doc:  # a run from before batches: one group a step
-            state["groups_in_epoch"] = state["step_in_epoch"]
-        if state["best"] is not None and state["best_epoch"] is None and state["history"]:  # an older run
-            state["best_epoch"] = min(state["history"], key=lambda h: h.get("val_loss", math.inf))["epoch"]
     plan = GroupPlan(data_dir, cfg.train_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), cfg.calibration(),
                      entries=by_split[cfg.train_split])
-    n_groups = len(plan)
-    if n_groups == 0:
+    if len(plan) == 0:
         raise InputError(f"{data_dir}: no stereo groups of {cfg.pairs} pair(s) with predictions {cfg.pred!r}"
                          f" in split {cfg.train_split!r}")
-    steps_per_epoch = -(-n_groups // cfg.batch_size)  # the last batch of an epoch may be smaller
-    run.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(run / "config.json", json.dumps({**asdict(cfg), "split_draw": draw, "parameters": counts},
-                                                      indent=1))
-    select_key = SELECT[cfg.select]
-    steps_now = 0
-    stopped = None
-    saved_at = None  # the (epoch, step in epoch, step) latest/ holds, so nothing is saved twice
-
-    def checkpoint_now():
-        nonlocal saved_at
-        here = (state["epoch"], state["step_in_epoch"], state["step"])
-        if saved_at != here:
-            _save_latest(run, model, opt, dict(state))
-        saved_at = here
-
-    def batches(stream):
-        batch = []
-        for g in stream:
-            batch.append(g)
-            if len(batch) == cfg.batch_size:
-                yield batch
-                batch = []
-        if batch:
-            yield batch
-
+    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, data_dir, by_split[cfg.val_split])
+    fit.start(run, learner, asdict(cfg), data_dir, {"split_draw": draw, "parameters": counts}, resume)
     model.train()
-    with checkpoint.StopOnSignal() as signals:
-        while state["epoch"] < cfg.epochs and state["stopped"] is None and stopped is None:
-            epoch = state["epoch"]
-            rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(epoch,)))
-            for groups in batches(plan.stream(rng, skip=state["groups_in_epoch"])):  # consumed groups left out
-                for group in opt.param_groups:  # linear warm-up
-                    group["lr"] = lr_at(cfg, state["step"], steps_per_epoch)
-                rgb, d, gt, masks = _batch(groups)
-                loss = group_loss(model(rgb, d), gt, masks, cfg)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, cfg.clip)
-                opt.step()
-                state["step"] += 1
-                state["step_in_epoch"] += 1
-                state["groups_in_epoch"] += len(groups)
-                state["epoch_loss_sum"] += float(loss.detach())
-                steps_now += 1
-                if cfg.checkpoint_every and state["step"] % cfg.checkpoint_every == 0:
-                    checkpoint_now()
-                if signals.requested is not None:
-                    stopped = "sigterm"
-                    break
-                if max_steps is not None and steps_now >= max_steps:
-                    stopped = "max_steps"
-                    break
-            if stopped == "sigterm" or (stopped is not None and state["groups_in_epoch"] < n_groups):
-                break  # a SIGTERM leaves the epoch's validation to the resumed run
-            # End of an epoch: validate, record, select, early stopping, checkpoint.
-            v = validate(model, data_dir, cfg, by_split[cfg.val_split])
-            value = v[select_key]
-            improved = state["best_epoch"] is None or (
-                math.isfinite(value) and not (state["best"] is not None and math.isfinite(state["best"])
-                                              and value >= state["best"]))
-            if improved:
-                state["best"], state["best_epoch"], state["bad"] = value, epoch, 0
-                _save_best(run, model)
-            else:
-                state["bad"] += 1
-            row = {"epoch": epoch, "steps": state["step"],
-                   "train_loss": state["epoch_loss_sum"] / max(state["step_in_epoch"], 1), **v,
-                   "select": cfg.select, "val_selected": value, "best_epoch": state["best_epoch"]}
-            state["history"].append(row)
-            checkpoint.write_history(run, state["history"])
-            log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val loss {v['val_loss']:.4f}, val RMSE"
-                     f" per view {v['val_rmse_per_view']:.4f} m (pooled {v['val_rmse_pooled']:.4f} m, {cfg.score_at}"
-                     f" size), invalid {v['invalid_pixels']}/{v['val_pixels']}" + (" (best)" if improved else ""))
-            state["epoch"] += 1
-            state["step_in_epoch"] = 0
-            state["groups_in_epoch"] = 0
-            state["epoch_loss_sum"] = 0.0
-            if state["bad"] >= cfg.patience:
-                state["stopped"] = "early_stopping"
-            checkpoint_now()
-            if stopped is None and signals.requested is not None:
-                stopped = "sigterm"
-    stopped = stopped or state["stopped"] or "epochs"
-    checkpoint_now()
-    best_row = next((h for h in state["history"] if h["epoch"] == state["best_epoch"]), None)
-    summary = {"stopped": stopped, "step": state["step"], "epoch": state["epoch"], "select": cfg.select,
-               "score_at": cfg.score_at, "best_epoch": state["best_epoch"], "best_value": state["best"],
-               "best_val": best_row, "history": state["history"],
-               "trainable_parameters": counts["trainable"], "frozen_parameters": counts["frozen"],
-               "arch": cfg.arch, "split_draw": draw}
-    atomic.write_text(run / "summary.json", json.dumps(summary, indent=1, default=float))
-    if stopped == "sigterm":
-        log.warning(f"SIGTERM: saved {run / 'latest'} at step {state['step']}; continue with --resume")
-    return summary
+    state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps)
+    s = fit.summary(learner, state, reason, counts["trainable"], counts["trainable"] + counts["frozen"],
+                    {"score_at": cfg.score_at, "arch": cfg.arch, "frozen_parameters": counts["frozen"],
+                     "split_draw": draw})
+    s.write(run / runs.SUMMARY)
+    return s.to_json()
 
 
 def run_config(run_dir) -> RefineConfig:
-    """The configuration a run was trained with (its ``config.json``)."""
-    from orchardgen.errors import read_json
-
-    p = Path(run_dir) / "config.json"
-    if not p.is_file():
-        raise InputError(f"--run: {run_dir}: not a refinement run (no config.json)")
-    doc = read_json(p, "a refinement run's config.json")
-    if not isinstance(doc, dict):
-        raise InputError(f"--run: {p}: must be a JSON object")
-    doc.pop("split_draw", None)  # the run's split: split_of_run
-    doc.pop("parameters", None)  # the parameter counts, recorded when the run started
-    return from_run(doc, f"--run: {p}")
+    """The configuration a run was trained with (its ``run_config.json``)."""
+    doc = runs.read_config(Path(run_dir), STAGE)
+    return from_run(dict(doc.config), f"--run: {Path(run_dir) / runs.CONFIG}")
 
 
 def load_run(run_dir):
@@ -403,8 +289,7 @@ def load_run(run_dir):
     run = Path(run_dir)
     cfg = run_config(run)
     model = build(cfg)
-    weights = checkpoint.run_weights(run, f"--run: {run_dir}")
-    model.load_state_dict(load_file(str(weights)))
+    model.load_state_dict(load_file(str(runs.weights(run))))
     return model.eval(), cfg
 
 

@@ -1,7 +1,7 @@
 """Self-supervised depth configuration (``orchardgen.selfsup/1`` TOML, flat); see ``configs/selfsup_default.toml``.
 
 The defaults, bounds and choices of every setting live on :class:`SelfsupConfig`'s fields; ``selfsup train``
-reads the file (``--config``) and its options override it. A run's ``config.json`` is this dataclass as a
+reads the file (``--config``) and its options override it. A run's ``run_config.json`` holds this dataclass as a
 dict. No torch here (the CLI imports it).
 """
 
@@ -56,7 +56,9 @@ class SelfsupConfig:
     score_mask: str = opt("tree", choices=SCORE_MASKS, doc="validation pixels (all: every pixel with ground truth)")
     depth_range: tuple[float, float] = opt((0.05, 20.0), lo=0, doc="metres: ground truth outside is not scored")
     select: str = opt("headline", choices=SELECT,
-                      doc="best.safetensors by: headline (median-scaled AbsRel, unscaled with gt poses) | photometric")
+                      doc="best/ by: headline (median-scaled AbsRel, unscaled with gt poses) | photometric")
+    patience: int = opt(5, lo=1, doc="early stopping: epochs without a better select value")
+    checkpoint_every: int = opt(0, lo=0, doc="also save latest/ every N steps (0 = off)")
 
     def _problem(self) -> tuple[str, str] | None:
         if self.width % 16 or self.height % 16:
@@ -99,7 +101,7 @@ def load(path) -> SelfsupConfig:
 
 
 def from_run(doc: dict, where: str) -> SelfsupConfig:
-    """The configuration recorded in a run's ``config.json``."""
+    """The configuration recorded in a run's ``run_config.json``."""
     names = {f.name for f in fields(SelfsupConfig)}
     if not isinstance(doc, dict):
         raise InputError(f"{where}: not a selfsup configuration")

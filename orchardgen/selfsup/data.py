@@ -96,11 +96,7 @@ def entries(ds, split, camera_sets=()) -> list[dict]:
 
 def count_samples(ds, shard_entries, offsets) -> int:
     """Samples in these shards (reads only the index columns)."""
-    n = 0
-    for e in shard_entries:
-        index = list(ds.rows(e, columns=INDEX_COLUMNS))
-        n += sum(len(sample_pairs(s, offsets)) for s in sequences(index))
-    return n
+    return sum(len(shard_pairs(ds, e, offsets)) for e in shard_entries)
 
 
 def shard_frames(ds, entry, size) -> list[dict]:
@@ -135,14 +131,12 @@ _YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523,
 _RGB = np.linalg.inv(_YIQ)
 
 
-def jitter(imgs: np.ndarray, rng: np.random.Generator, brightness: float, contrast: float, saturation: float,
-           hue: float) -> np.ndarray:
+def jitter(imgs: np.ndarray, draws: np.ndarray, factors: np.ndarray, brightness: float, contrast: float,
+           saturation: float, hue: float) -> np.ndarray:
     """Colour jitter of (..., 3, H, W) images in [0, 1], the same draw for all of them; each of brightness,
-    contrast, saturation and hue with probability 0.5 (factors uniform in [1 − x, 1 + x], hue a rotation
-    of the chroma by up to ``hue`` of a turn)."""
+    contrast, saturation and hue with probability 0.5 (``draws`` < 0.5; factors uniform in [1 − x, 1 + x] from
+    ``factors`` in [-1, 1], hue a rotation of the chroma by up to ``hue`` of a turn)."""
     out = imgs.astype(np.float32, copy=True)
-    draws = rng.random(4)
-    factors = rng.uniform(-1.0, 1.0, 4)
     if brightness and draws[0] < 0.5:
         out *= 1.0 + brightness * factors[0]
     if contrast and draws[1] < 0.5:
@@ -168,39 +162,71 @@ def flipped(s: dict) -> dict:
             "T_gt": FLIP @ s["T_gt"] @ FLIP, "gt": s["gt"][:, ::-1].copy(), "labels": s["labels"][:, ::-1].copy()}
 
 
-def augment(s: dict, rng: np.random.Generator, cfg) -> dict:
-    if cfg.flip and rng.random() < 0.5:
+def augment_draws(rng: np.random.Generator, cfg) -> tuple:
+    """A sample's augmentation, drawn before its pixels are read: (flip, jitter draws, jitter factors)."""
+    flip = bool(cfg.flip and rng.random() < 0.5)
+    return flip, rng.random(4), rng.uniform(-1.0, 1.0, 4)
+
+
+def augment(s: dict, draws: tuple, cfg) -> dict:
+    flip, chance, factors = draws
+    if flip:
         s = flipped(s)
     both = np.concatenate([s["target"][None], s["sources"]])
-    aug = jitter(both, rng, cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue)
+    aug = jitter(both, chance, factors, cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue)
     return {**s, "target_in": aug[0], "sources_in": aug[1:]}
 
 
 # ------------------------------------------------------------------ samples and batches
 
 
-def samples(ds, shard_entries, cfg, rng: np.random.Generator | None = None, buffer: int = 64) -> Iterator[dict]:
-    """The samples of these shards. With ``rng``: shards in a random order, samples drawn from a shuffle
-    buffer and augmented; without: in order, not augmented (``target_in`` = ``target``)."""
+def shard_pairs(ds, entry, offsets) -> list[tuple[int, tuple[int, ...]]]:
+    """(target, sources) row numbers of one shard's samples, in :func:`shard_samples` order (index columns only)."""
+    index = list(ds.rows(entry, columns=INDEX_COLUMNS))
+    return [p for seq in sequences(index) for p in sample_pairs(seq, offsets)]
+
+
+def samples(ds, shard_entries, cfg, rng: np.random.Generator | None = None, buffer: int = 64,
+            skip: int = 0) -> Iterator[dict]:
+    """The samples of these shards after the first ``skip``. With ``rng``: shards in a random order, samples
+    drawn from a shuffle buffer and augmented; without: in order, not augmented (``target_in`` = ``target``).
+    The order and every augmentation are drawn first, on the shards' index columns alone, so the skipped
+    samples are never decoded and a shard is decoded only when one of its samples is left (a resumed epoch
+    continues with exactly the samples an uninterrupted one would have given)."""
     size = (cfg.width, cfg.height)
     order = list(range(len(shard_entries)))
     if rng is not None:
         rng.shuffle(order)
-    buf: list[dict] = []
+    pairs = {i: shard_pairs(ds, shard_entries[i], cfg.offsets) for i in order}
+    plan: list[tuple[tuple[int, int], tuple | None]] = []
+    buf: list[tuple[int, int]] = []
 
     def pop():
-        s = buf.pop(int(rng.integers(len(buf))) if rng is not None else 0)
-        if rng is not None:
-            return augment(s, rng, cfg)
-        return {**s, "target_in": s["target"], "sources_in": s["sources"]}
+        key = buf.pop(int(rng.integers(len(buf))) if rng is not None else 0)
+        plan.append((key, augment_draws(rng, cfg) if rng is not None else None))
 
     for i in order:
-        for s in shard_samples(shard_frames(ds, shard_entries[i], size), cfg.offsets):
-            buf.append(s)
+        for k in range(len(pairs[i])):
+            buf.append((i, k))
             if rng is None or len(buf) >= buffer:
-                yield pop()
+                pop()
     while buf:
-        yield pop()
+        pop()
+    rest = plan[skip:]
+    left: dict[int, int] = {}
+    for (i, _), _ in rest:
+        left[i] = left.get(i, 0) + 1
+    frames: dict[int, list[dict]] = {}
+    for (i, k), draws in rest:
+        if i not in frames:
+            frames[i] = shard_frames(ds, shard_entries[i], size)
+        t, src = pairs[i][k]
+        s = make_sample(frames[i], t, src)
+        left[i] -= 1
+        if not left[i]:
+            del frames[i]  # its last sample: the shard's frames go
+        yield augment(s, draws, cfg) if draws is not None else {**s, "target_in": s["target"],
+                                                                 "sources_in": s["sources"]}
 
 
 def frame_sequences(frames: list[dict]) -> list[list[int]]:

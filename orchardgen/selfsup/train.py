@@ -11,14 +11,15 @@ Validation (every epoch, and once before training: ``initial``) scores the depth
 the working size against the nearest-resized ground truth on ``score_mask``: AbsRel, RMSE and the rest,
 unscaled and median-scaled (each frame × median(GT)/median(pred)); the photometric loss of the validation
 samples; and, with predicted poses, ATE/RPE of the validation sequences (:mod:`orchardgen.selfsup.poses`).
-``best.safetensors`` follows ``select``: ``headline`` = median-scaled AbsRel (unscaled AbsRel with gt poses),
-or ``photometric`` (the only label-free choice). A run holds ``config.json``, ``best.safetensors``,
-``latest/`` (:mod:`orchardgen.train.checkpoint`: ``--resume`` continues, mid-epoch too), ``summary.json``.
+``best/`` follows ``select``: ``headline`` = median-scaled AbsRel (unscaled AbsRel with gt poses), or
+``photometric`` (the only label-free choice); early stopping after ``patience`` epochs without a better value.
+The loop, checkpoints (``latest/`` every epoch and every ``checkpoint_every`` steps, SIGTERM → exit 75),
+``--resume`` (mid-epoch too: the consumed samples are never decoded; only ``patience`` and
+``checkpoint_every`` may change) and the run folder are the skeleton's (:mod:`orchardgen.learn`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path
@@ -27,16 +28,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from orchardgen import atomic
 from orchardgen.depth import metrics
 from orchardgen.errors import InputError
+from orchardgen.learn import loop as fit, run as runs
+from orchardgen.learn.loop import Learner
 from orchardgen.selfsup import data, losses, poses
 from orchardgen.selfsup.config import SelfsupConfig
 from orchardgen.selfsup.models import SelfsupModel, disp_to_depth
 from orchardgen.selfsup.warp import synthesize
-from orchardgen.train import checkpoint
 
 log = logging.getLogger("orchardgen.selfsup")
+STAGE = "selfsup"
 
 
 def device_of(name: str) -> torch.device:
@@ -166,8 +168,47 @@ def _lr(cfg: SelfsupConfig, step: int, total: int) -> float:
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
 
 
+class SelfsupLearner(Learner):
+    """Self-supervised training's part of the loop: shuffled samples, the view-synthesis loss, cosine lr."""
+
+    stage = STAGE
+    log = log
+    resumable = ("patience", "checkpoint_every")  # epochs set the cosine schedule's length
+
+    def __init__(self, model, opt, cfg: SelfsupConfig, ds, train_entries, val_entries, n_samples, device):
+        super().__init__(model, opt, cfg)
+        self.ds, self.train_entries, self.val_entries, self.device = ds, train_entries, val_entries, device
+        self.spe = math.ceil(n_samples / cfg.batch)
+        self.total = cfg.epochs * self.spe
+
+    def steps_in_epoch(self, epoch: int) -> int:
+        return self.spe
+
+    def batches(self, epoch: int, skip: int):
+        rng = np.random.default_rng(np.random.SeedSequence(self.cfg.seed, spawn_key=(epoch,)))
+        return data.batches(data.samples(self.ds, self.train_entries, self.cfg, rng, skip=skip * self.cfg.batch),
+                            self.cfg.batch)
+
+    def train_step(self, b, state) -> float:
+        for g in self.opt.param_groups:
+            g["lr"] = _lr(self.cfg, state.step, self.total)
+        loss, _ = loss_of(self.model, tensors(b, self.device), self.cfg)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return float(loss.detach())
+
+    def validate(self, epoch: int) -> dict:
+        return evaluate(self.model, self.ds, self.val_entries, self.cfg, self.device) if self.val_entries else {}
+
+    def describe(self, row: dict) -> str:
+        return f"train {row['train_loss']:.4f}; {_brief(row if 'abs_rel' in row else {})}"
+
+
 def train(data_dir, cfg: SelfsupConfig, run_dir, resume: bool = False, max_steps: int | None = None,
           device: str = "cpu") -> dict:
+    """Train; returns the summary (also RUN/summary.json). ``max_steps``: stop after that many optimizer steps
+    of this call (with a latest checkpoint); SIGTERM: the summary says ``stopped = "sigterm"``."""
     from orchardgen import dataset
 
     cfg.check()
@@ -179,88 +220,35 @@ def train(data_dir, cfg: SelfsupConfig, run_dir, resume: bool = False, max_steps
     if n_samples == 0:
         sets = ", ".join(cfg.camera_sets) or "any camera set"
         raise InputError(f"{data_dir}: no sequences of two or more frames in split {cfg.train_split!r} ({sets})")
-    steps_per_epoch = math.ceil(n_samples / cfg.batch)
-    total_steps = cfg.epochs * steps_per_epoch
-    torch.manual_seed(cfg.seed)
     run = Path(run_dir)
+    torch.manual_seed(cfg.seed)
     model = build(cfg).to(dev)
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.poses == "gt":  # the pose network takes no part
         params = [p for p in model.depth.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    state = {"epoch": 0, "step_in_epoch": 0, "step": 0, "best": None, "history": [], "initial": None}
+    learner = SelfsupLearner(model, opt, cfg, ds, train_entries, val_entries, n_samples, dev)
+    counts = {"depth": sum(p.numel() for p in model.depth.parameters()),
+              "pose": sum(p.numel() for p in model.pose.parameters()) if cfg.poses == "predicted" else 0}
+    initial = None
     if resume:
-        state.update(checkpoint.load_state(checkpoint.latest_dir(run), model, opt))
-    run.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(run / "config.json", json.dumps(cfg.to_dict(), indent=1))
-    if state["initial"] is None and val_entries:
-        state["initial"] = evaluate(model, ds, val_entries, cfg, dev)
-        log.info(f"initial: {_brief(state['initial'])}")
-    steps_now = 0
-    stopped = "epochs"
+        initial = runs.check_resume(run, STAGE, cfg.to_dict(), learner.resumable).record.get("initial")
+    elif val_entries:
+        initial = evaluate(model, ds, val_entries, cfg, dev)
+        log.info(f"initial: {_brief(initial)}")
+    fit.start(run, learner, cfg.to_dict(), data_dir, {"initial": initial, "train_samples": n_samples,
+                                                      "parameters": counts}, resume)
     model.train()
-    with checkpoint.StopOnSignal() as stop:
-        while state["epoch"] < cfg.epochs:
-            rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(state["epoch"],)))
-            total, n = 0.0, 0
-            stream = data.batches(data.samples(ds, train_entries, cfg, rng), cfg.batch)
-            for i, b in enumerate(stream):
-                if i < state["step_in_epoch"]:
-                    continue
-                for g in opt.param_groups:
-                    g["lr"] = _lr(cfg, state["step"], total_steps)
-                loss, _ = loss_of(model, tensors(b, dev), cfg)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                state["step"] += 1
-                state["step_in_epoch"] = i + 1
-                total += float(loss.detach())
-                n += 1
-                steps_now += 1
-                if max_steps is not None and steps_now >= max_steps:
-                    stopped = "max_steps"
-                    break
-                if stop.requested:
-                    stopped = "signal"
-                    break
-            if stopped in ("max_steps", "signal"):
-                break
-            v = evaluate(model, ds, val_entries, cfg, dev) if val_entries else {}
-            state["history"].append({"epoch": state["epoch"], "train_loss": total / max(n, 1), **v})
-            key = cfg.select
-            score = v.get(key, float("nan"))
-            if state["best"] is None or (math.isfinite(score) and score < state["best"]):
-                _save_best(model, run)
-                state["best"] = score
-                state["best_epoch"] = state["epoch"]
-            log.info(f"epoch {state['epoch']}: train {total / max(n, 1):.4f}; {_brief(v)}")
-            state["epoch"] += 1
-            state["step_in_epoch"] = 0
-    tmp = checkpoint.fresh_dir(run / ".tmp-latest")
-    checkpoint.save_state(tmp, model, opt, state)
-    checkpoint.swap_dir(tmp, run / "latest")
+    state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps)
     final = None
-    if stopped != "signal" and val_entries:
-        final = state["history"][-1] if stopped == "epochs" and state["history"] else evaluate(model, ds, val_entries,
-                                                                                                cfg, dev)
-    summary = {"stopped": stopped, "step": state["step"], "epoch": state["epoch"], "poses": cfg.poses,
-               "select": cfg.select, "best": state["best"], "best_epoch": state.get("best_epoch"),
-               "initial": state["initial"], "final": final, "history": state["history"],
-               "train_samples": n_samples, "parameters": {
-                   "depth": sum(p.numel() for p in model.depth.parameters()),
-                   "pose": sum(p.numel() for p in model.pose.parameters()) if cfg.poses == "predicted" else 0}}
-    if not (run / "best.safetensors").exists():
-        _save_best(model, run)
-    atomic.write_text(run / "summary.json", json.dumps(summary, indent=1, default=float))
-    return summary
-
-
-def _save_best(model, run: Path) -> None:
-    from safetensors.torch import save_file
-
-    with atomic.atomic_path(run / "best.safetensors") as tmp:
-        save_file({k: t.detach().cpu().contiguous() for k, t in model.state_dict().items()}, str(tmp))
+    if reason != "sigterm" and val_entries:
+        final = state.history[-1] if reason in ("epochs", "early_stopping") and state.history else evaluate(
+            model, ds, val_entries, cfg, dev)
+    s = fit.summary(learner, state, reason, sum(p.numel() for p in params), counts["depth"] + counts["pose"],
+                    {"poses": cfg.poses, "initial": initial, "final": final, "train_samples": n_samples,
+                     "parameters": counts})
+    s.write(run / runs.SUMMARY)
+    return s.to_json()
 
 
 def _brief(v: dict) -> str:
@@ -280,14 +268,8 @@ def load_run(run_dir, device: str = "cpu"):
     from orchardgen.selfsup.config import from_run
 
     run = Path(run_dir)
-    try:
-        doc = json.loads((run / "config.json").read_text())
-    except FileNotFoundError:
-        raise InputError(f"--run: {run_dir}: not a selfsup run (no config.json)") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"--run: {run / 'config.json'}: not valid JSON ({exc})") from None
-    cfg = from_run(doc, f"--run: {run / 'config.json'}")
+    doc = runs.read_config(run, STAGE)
+    cfg = from_run(doc.config, f"--run: {run / runs.CONFIG}")
     model = build(cfg)
-    weights = checkpoint.run_weights(run, f"--run: {run_dir}")
-    model.load_state_dict(load_file(str(weights)))
+    model.load_state_dict(load_file(str(runs.weights(run))))
     return model.to(device_of(device)).eval(), cfg

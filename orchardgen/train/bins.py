@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from orchardgen.train import heads
+
 SPACINGS = ("uniform", "log")
 
 
@@ -220,12 +222,7 @@ def head_info(model) -> dict:
             "bins_metric_branch": h.metric_branch}
 
 
-def save(model: BinsDepth, directory) -> None:
-    from safetensors.torch import save_file
-
-    model.config.save_pretrained(str(directory))
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-              str(directory / "model.safetensors"))
+save = heads.save_config_and_weights  # config.json + model.safetensors
 
 
 def load(directory, info: dict) -> BinsDepth:
@@ -240,3 +237,10 @@ def load(directory, info: dict) -> BinsDepth:
     m.load_state_dict(load_file(str(directory / "model.safetensors")))
     set_metric_branch(m, info.get("bins_metric_branch", True))
     return m
+
+
+heads.register(heads.Head(
+    "bins", make=heads.wrapping("bins", lambda m, cfg: BinsDepth(m, cfg.bins, *(cfg.bins_range or cfg.depth_range),
+                                                                 cfg.bins_spacing), head_info),
+    save=save, load=load, info=head_info, describe=lambda m, cfg: describe(m, cfg.bins_relative_epochs),
+    begin_epoch=lambda m, cfg, epoch: set_metric_branch(m, epoch >= cfg.bins_relative_epochs), config_names=("bins",)))

@@ -16,6 +16,12 @@ LORA_TARGETS = ("qv", "qkv", "qkvo")
 """``[lora] targets``: which attention projections of every encoder block get adapters (q, k, v, o = output)."""
 
 
+def _heads():
+    from orchardgen.train.heads import names  # the registry: a registered head is a valid [model] head
+
+    return names()
+
+
 def _box_modes():
     from orchardgen.train.losses import BOX_MODES  # torch: only when a config is read
 
@@ -26,7 +32,8 @@ def _box_modes():
 class TrainConfig:
     init: str = opt("tiny", section="model", doc="tiny (random, not pretrained) or a Hugging Face DA2 directory")
     max_depth: int = opt(20, lo=1, hi=1000, section="model", doc="metric head output: sigmoid * max_depth (m)")
-    head: str = opt("dpt", choices=("dpt", "lite_fpn", "bins", "scaleformer"), section="model")
+    head: str = opt("dpt", choices=_heads, section="model", doc="dpt | lite_fpn | bins | scaleformer (with"
+                    " adapter = \"daa\") | a head registered in orchardgen.train.heads")
     lite_fpn_width: int = opt(64, lo=8, hi=1024, section="model")
     lite_fpn_smoothing: str = opt("finest", choices=("finest", "each"), section="model",
                                   doc="lite_fpn: one dw-separable block with norms on the finest level (paper 000)"
@@ -93,7 +100,7 @@ class TrainConfig:
         return self.lora_rank if self.lora_alpha is None else self.lora_alpha
 
     def to_dict(self) -> dict:
-        """The resolved configuration (``run_config.json``): ``lora_alpha`` is the effective alpha."""
+        """The resolved configuration (``run_config.json``'s ``config``): ``lora_alpha`` is the effective alpha."""
         return {**asdict(self), "lora_alpha": self.lora_alpha_effective}
 
     def config_check(self, t: Table) -> None:

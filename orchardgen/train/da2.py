@@ -112,21 +112,11 @@ def build_model(source: str, seed: int = 0, max_depth: float = 20, checkpoint_ki
     from transformers.utils import logging as hf_logging
 
     hf_logging.disable_progress_bar()
+    from orchardgen.train import heads
+
+    head = heads.for_info(info)
     try:
-        if info.get("head") == "lite_fpn":
-            from orchardgen.train import litefpn
-
-            m = litefpn.load(d, int(info.get("lite_fpn_width", 64)))
-        elif info.get("head") == "bins":
-            from orchardgen.train import bins
-
-            m = bins.load(d, info)
-        elif info.get("adapter") == "daa":  # DepthFisheye (paper 002)
-            from orchardgen.train import daa
-
-            m = daa.load(d, info)
-        else:
-            m = DepthAnythingForDepthEstimation.from_pretrained(str(d), local_files_only=True)
+        m = head.load(d, info)
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(f"--weights: {d}: cannot load the model: {str(exc).splitlines()[0]}") from None
     if info.get("pos_embed_interpolation") == "official":  # fine-tuned from an official checkpoint

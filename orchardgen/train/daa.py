@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from orchardgen.errors import InputError
+from orchardgen.train import heads
 
 HEADS = ("dpt", "scaleformer")
 SFH_WIDTH = 64
@@ -241,12 +242,7 @@ def head_info(model) -> dict:
             "parameters": core.parameter_counts()}
 
 
-def save(model: DAADepth, directory) -> None:
-    from safetensors.torch import save_file
-
-    model.config.save_pretrained(str(directory))
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-              str(directory / "model.safetensors"))
+save = heads.save_config_and_weights  # config.json + model.safetensors
 
 
 def load(directory, info: dict) -> DAADepth:
@@ -307,3 +303,7 @@ def make_model(cfg, weights: str | None = None):
     model = DAADepth(base, adapter=True, head=cfg.head, sh_order=cfg.sh_order, rank=cfg.daa_rank,
                      scaleformer_layers=cfg.scaleformer_layers, max_depth=cfg.max_depth, tune_dpt=cfg.daa_tune_dpt)
     return model, {**info, **{k: v for k, v in head_info(model).items() if k != "parameters"}}
+
+
+heads.register(heads.Head("daa", make=make_model, save=save, load=load, info=head_info,
+                          describe=lambda m, cfg: describe(m), config_names=("scaleformer",)))

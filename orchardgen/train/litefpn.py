@@ -38,6 +38,8 @@ from types import SimpleNamespace
 import torch.nn.functional as F
 from torch import nn
 
+from orchardgen.train import heads
+
 SCALES = (4.0, 2.0, 1.0, 0.5)
 SMOOTHING = ("finest", "each")
 LEGACY_SMOOTHING = "each"  # what a saved model without the key holds
@@ -149,12 +151,7 @@ def head_info(model: LiteFPNDepth) -> dict:
     return {"lite_fpn_width": int(model.width), "lite_fpn_smoothing": model.smoothing}
 
 
-def save(model: LiteFPNDepth, directory) -> None:
-    from safetensors.torch import save_file
-
-    model.config.save_pretrained(str(directory))
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-              str(directory / "model.safetensors"))
+save = heads.save_config_and_weights  # config.json + model.safetensors
 
 
 def saved_smoothing(directory) -> str:
@@ -174,3 +171,10 @@ def load(directory, width: int, smoothing: str | None = None) -> LiteFPNDepth:
     m = LiteFPNDepth(DepthAnythingForDepthEstimation(cfg), width, smoothing or saved_smoothing(directory))
     m.load_state_dict(load_file(str(directory / "model.safetensors")))
     return m
+
+
+heads.register(heads.Head(
+    "lite_fpn", make=heads.wrapping("lite_fpn", lambda m, cfg: LiteFPNDepth(m, cfg.lite_fpn_width, cfg.lite_fpn_smoothing),
+                                    head_info),
+    save=save, load=lambda d, info: load(d, int(info.get("lite_fpn_width", 64)), info.get("lite_fpn_smoothing")),
+    info=head_info, config_names=("lite_fpn",)))

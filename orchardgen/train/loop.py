@@ -1,27 +1,20 @@
 """Fine-tuning Depth Anything V2 (metric head) on the shards.
 
 AdamW with two parameter groups (encoder at ``lr``, neck and head at ``lr × head_lr_mult``), poly decay
-over all steps, epochs with validation, early stopping with patience. A run directory holds:
-
-* ``latest/``: ``model.safetensors`` (the training model's weights), ``config.json``, ``train_state.safetensors``
-  (optimizer tensors, torch RNG state) and ``train_state.json`` (epoch, step, scheduler, history, …), so
-  ``--resume`` continues exactly where the run stopped, mid-epoch included (the consumed batches of the
-  epoch are skipped without decoding). Saved at the end of every epoch, every ``checkpoint_every`` steps
-  (0 = off), at the end of the run, and on SIGTERM at the next step's end (the run then stops with
-  ``stopped = "sigterm"``; the command exits with :data:`checkpoint.EXIT_RESUMABLE`);
-* ``best/``: the best model by the validation metric ``select`` (default ``rmse``: RMSE over the target mask,
-  per image then averaged), as ``save_pretrained`` (safetensors; LoRA merged), with ``orchardgen.json``
-  describing it (source, pretrained or not, epoch, metrics); early stopping counts epochs without a better
-  value of the same metric;
-* ``metrics.csv``, ``metrics.json``, ``metrics.png``, ``run_config.json`` (the resolved configuration) and
-  ``summary.json``.
+over all steps, epochs with validation, early stopping with patience. The loop, the checkpoints, ``--resume``
+(only ``patience`` and ``checkpoint_every`` may change: ``epochs`` set the schedule's length) and the run folder
+are the skeleton's (:mod:`orchardgen.learn`); ``latest/`` also holds the model's ``config.json`` and the
+scheduler's state, and ``--resume`` skips the consumed batches of the epoch without decoding them. ``best/``
+is the best model by the validation metric ``select`` (default ``rmse``: RMSE over the target mask, per image
+then averaged) as its head saves it (:mod:`orchardgen.train.heads`; LoRA merged), with ``orchardgen.json``
+describing it (source, pretrained or not, head, epoch, metrics).
 
 Validation scores every masked pixel with positive finite ground truth: a prediction ≤ 0 or non-finite is
 clamped to :data:`orchardgen.depth.metrics.FLOOR_M`, scored there and counted (``invalid_pixels``,
 ``invalid_fraction``). It reports RMSE and AbsRel per image then averaged (``*_per_image``) and
 pixel-pooled (``*_pooled``), and SiLog (λ = ``silog_lambda``, per image then averaged).
 
-Checkpoint directories are written beside their target and swapped in by rename. DDP: launched with
+DDP: launched with
 ``torchrun``, each rank streams its share of the frames (same number of steps per rank); rank 0 validates
 and writes. AMP (bfloat16 autocast) is used on CUDA when ``amp`` is on.
 """
@@ -33,21 +26,20 @@ import logging
 import math
 import os
 import re
-import shutil
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from orchardgen import atomic
-from orchardgen.train import checkpoint, losses
-from orchardgen.train.config import TrainConfig
-from orchardgen.train.da2 import build_model
 from orchardgen.errors import InputError
+from orchardgen.learn import checkpoint, loop as fit, run as runs
+from orchardgen.learn.loop import Learner
+from orchardgen.train import losses
+from orchardgen.train.config import TrainConfig
 from orchardgen.train.data import ShardFrames, model_inputs, frame_options, split_record, steps_per_epoch
 
 log = logging.getLogger("orchardgen.train")
+STAGE = "da2"
 TARGET_INDEX = {"trunk": 0, "tree": 1, "spur": 2, "all": 4}  # into data.MASK_NAMES (+ ALL_MASK)
 SELECT = {"rmse": "val_rmse_per_image", "silog": "val_silog", "abs_rel": "val_abs_rel_per_image"}
 """``[train] select`` → the validation value that picks ``best/`` and drives early stopping (lower is better)."""
@@ -107,24 +99,11 @@ def trainable_parameters(model) -> tuple[int, int]:
 
 
 def make_model(cfg: TrainConfig, weights: str | None):
-    if cfg.adapter == "daa":  # DepthFisheye (paper 002): a frozen DA2 with adapters and the ScaleFormer head
-        from orchardgen.train import daa
+    """(model, info): the head the configuration names, built through the registry (:mod:`orchardgen.train.heads`),
+    with LoRA on the encoder when ``[lora] enabled``."""
+    from orchardgen.train import heads
 
-        return daa.make_model(cfg, weights)
-    model, info = build_model(weights or cfg.init, seed=cfg.seed, max_depth=cfg.max_depth)
-    if getattr(model.config, "depth_estimation_type", "metric") != "metric":
-        model.config.depth_estimation_type = "metric"
-    if cfg.head == "lite_fpn" and info.get("head") != "lite_fpn":
-        from orchardgen.train.litefpn import LiteFPNDepth
-
-        model = LiteFPNDepth(model, cfg.lite_fpn_width, cfg.lite_fpn_smoothing)
-        info = {**info, "head": "lite_fpn", "lite_fpn_width": cfg.lite_fpn_width,
-                "lite_fpn_smoothing": cfg.lite_fpn_smoothing}
-    if cfg.head == "bins" and info.get("head") != "bins":
-        from orchardgen.train.bins import BinsDepth
-
-        model = BinsDepth(model, cfg.bins, *(cfg.bins_range or cfg.depth_range), cfg.bins_spacing)
-        info = {**info, "head": "bins"}
+    model, info = heads.for_config(cfg).make(cfg, weights)
     if cfg.lora:
         model = apply_lora(model, cfg.lora_rank, cfg.lora_alpha_effective, cfg.lora_targets)
     return model, info
@@ -153,51 +132,23 @@ def plain_model(model):
     return m
 
 
-def save_latest(run: Path, model, opt, sched, state: dict) -> None:
-    tmp = checkpoint.fresh_dir(run / ".tmp-latest")
-    base = model.get_base_model() if hasattr(model, "get_base_model") else model
-    base.config.save_pretrained(str(tmp))
-    checkpoint.save_state(tmp, model, opt, {**state, "scheduler": sched.state_dict()})
-    checkpoint.swap_dir(tmp, run / "latest")
-
-
-def load_latest(run: Path, model, opt, sched) -> dict:
-    doc = checkpoint.load_state(checkpoint.latest_dir(run), model, opt)
-    sched.load_state_dict(doc.pop("scheduler"))
-    doc.pop("optimizer", None)
-    return doc
-
-
-def save_best(run: Path, model, info: dict, cfg: TrainConfig, epoch: int, metrics: dict) -> None:
+def save_best(directory: Path, model, info: dict, cfg: TrainConfig, epoch: int, metrics: dict) -> None:
+    """``best/``: the plain model (LoRA merged) as its head saves it, and ``orchardgen.json`` describing it
+    (what the head's loader reads back, the epoch and the validation metrics)."""
     from transformers.utils import logging as hf_logging
 
-    hf_logging.disable_progress_bar()
-    tmp = run / ".tmp-best"
-    shutil.rmtree(tmp, ignore_errors=True)
-    m = plain_model(model)
-    from orchardgen.train.litefpn import LiteFPNDepth, head_info as lite_info, save as save_lite
-    from orchardgen.train import bins, daa
+    from orchardgen.train import heads
 
-    if isinstance(m, LiteFPNDepth):
-        tmp.mkdir(parents=True)
-        save_lite(m, tmp)
-    elif isinstance(m, bins.BinsDepth):
-        tmp.mkdir(parents=True)
-        bins.save(m, tmp)
-    elif isinstance(m, daa.DAADepth):
-        tmp.mkdir(parents=True)
-        daa.save(m, tmp)
-    else:
-        m.save_pretrained(str(tmp), safe_serialization=True)
+    hf_logging.disable_progress_bar()
+    head = heads.for_config(cfg)
+    m = plain_model(model)
+    head.save(m, directory)
     model_info = {**info, "fine_tuned": True, "epoch": epoch, "lora": cfg.lora, "target": cfg.target,
                   "box_mode": cfg.box_mode, "head": cfg.head,
                   **({"lora_rank": cfg.lora_rank, "lora_alpha": cfg.lora_alpha_effective,
-                      "lora_targets": cfg.lora_targets} if cfg.lora else {}),
-                  **(lite_info(m) if isinstance(m, LiteFPNDepth) else {}),
-                  **(bins.head_info(m) if isinstance(m, bins.BinsDepth) else {}),
-                  **(daa.head_info(m) if isinstance(m, daa.DAADepth) else {})}
-    (tmp / "orchardgen.json").write_text(json.dumps({"model_info": model_info, "val": metrics}, indent=1))
-    checkpoint.swap_dir(tmp, run / "best")
+                      "lora_targets": cfg.lora_targets} if cfg.lora else {}), **head.info(m)}
+    (directory / "orchardgen.json").write_text(json.dumps({"model_info": model_info, "val": runs.finite(metrics)},
+                                                          indent=1))
 
 
 @torch.no_grad()
@@ -228,63 +179,100 @@ def validate(model, ds: ShardFrames, cfg: TrainConfig, device) -> dict:
             "invalid_fraction": r["invalid_fraction"]}
 
 
-def _write_metrics(run: Path, history: list[dict]) -> None:
-    if not history:
-        return
-    checkpoint.write_history(run, history)
-    import matplotlib
+class DA2Learner(Learner):
+    """DA2 fine-tuning's part of the loop: shard frames (DDP: each rank its share), the masked SiLog (+ box, L1,
+    SSIM terms), AdamW with poly decay, validation over the target mask."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    stage = STAGE
+    log = log
+    resumable = ("patience", "checkpoint_every")  # epochs set the poly schedule's length
 
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
-    ep = [h["epoch"] for h in history]
-    ax.plot(ep, [h["train_loss"] for h in history], marker="o", label="train loss (SiLog)")
-    ax.plot(ep, [h["val_silog"] for h in history], marker="o", label="validation SiLog")
-    ax.set_xlabel("epoch")
-    ax.legend(fontsize=7)
-    ax2 = ax.twinx()
-    ax2.plot(ep, [h.get("val_rmse_per_image", math.nan) for h in history], color="tab:red", marker="s",
-             label="validation RMSE per image (m)")
-    ax2.plot(ep, [h.get("val_rmse_pooled", math.nan) for h in history], color="tab:red", marker="^", linestyle=":",
-             label="validation RMSE pooled (m)")
-    ax2.legend(fontsize=7, loc="upper center")
-    ax2.set_ylabel("RMSE (m)", color="tab:red")
-    with atomic.atomic_path(run / "metrics.png") as tmp:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-    plt.close(fig)
+    def __init__(self, core, net, opt, cfg: TrainConfig, data_dir, info, head, rank, world, device):
+        super().__init__(core, opt, cfg)  # latest/ holds the unwrapped model; the steps go through ``net`` (DDP)
+        self.select_key = SELECT[cfg.select]
+        self.core, self.net, self.data_dir, self.info, self.head = core, net, data_dir, info, head
+        self.rank, self.world, self.device = rank, world, device
+        self.camera_order = cfg.sh_order if cfg.adapter == "daa" else None  # the adapters' camera embedding
+        self.spe = [steps_per_epoch(self.frames(e), cfg.batch_size) for e in range(cfg.epochs)]
+        if cfg.max_steps_per_epoch:
+            self.spe = [min(s, cfg.max_steps_per_epoch) for s in self.spe]
+        total = sum(self.spe)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: max(0.0, 1.0 - step / max(total, 1)) ** cfg.poly_power)
+        self.val_ds = ShardFrames(data_dir, cfg.val_split, cfg.size, cfg.seed, False, cfg.camera_sets or None, 0,
+                                  cfg.depth_range, camera_order=self.camera_order,
+                                  **frame_options(cfg)) if rank == 0 else None
+        self.use_amp = cfg.amp and device == "cuda"
+        self.t_idx = TARGET_INDEX[cfg.target]
 
+    def frames(self, epoch: int) -> ShardFrames:
+        cfg = self.cfg
+        sets = cfg.curriculum_camera_sets if epoch < cfg.curriculum_epochs else (cfg.camera_sets or None)
+        ds = ShardFrames(self.data_dir, cfg.train_split, cfg.size, cfg.seed, True, sets, cfg.shuffle_buffer,
+                         cfg.depth_range, self.rank, self.world, camera_order=self.camera_order, **frame_options(cfg))
+        ds.set_epoch(epoch)
+        return ds
 
-def resumed_config(run: Path, cfg: TrainConfig) -> TrainConfig:
-    """``cfg`` for ``--resume``: the adapter settings that shape ``latest/``'s weights as the run recorded them
-    (``run_config.json``): the Lite-FPN smoothing (``"each"`` in runs from before the option) and the LoRA
-    targets; and the LoRA alpha where ``cfg`` gives none (runs from before alpha = rank kept 8)."""
-    import dataclasses
+    def steps_in_epoch(self, epoch: int) -> int:
+        return self.spe[epoch]
 
-    try:
-        was = json.loads((run / "run_config.json").read_text())["config"]
-    except (OSError, ValueError, KeyError):
-        return cfg
-    changes = {}
-    if cfg.head == "lite_fpn" and was.get("head") == "lite_fpn":
-        changes["lite_fpn_smoothing"] = was.get("lite_fpn_smoothing", "each")
-    if cfg.lora and was.get("lora"):
-        changes["lora_targets"] = was.get("lora_targets", "qkv")
-        if cfg.lora_alpha is None and was.get("lora_alpha") is not None:
-            changes["lora_alpha"] = int(was["lora_alpha"])
-    changes = {k: v for k, v in changes.items() if getattr(cfg, k) != v}
-    for k, v in changes.items():
-        log.info(f"--resume: {k} = {v!r} as {run} recorded it (the configuration gives {getattr(cfg, k)!r})")
-    return dataclasses.replace(cfg, **changes) if changes else cfg
+    def begin_epoch(self, epoch: int) -> None:
+        self.head.begin_epoch(self.model, self.cfg, epoch)
 
+    def batches(self, epoch: int, skip: int):
+        cfg = self.cfg
+        ds = self.frames(epoch)
+        ds.skip_batches(skip, cfg.batch_size)  # consumed before a resume: never decoded
+        return torch.utils.data.DataLoader(
+            ds, batch_size=cfg.batch_size, num_workers=cfg.workers, drop_last=True,
+            generator=torch.Generator().manual_seed(cfg.seed),  # leaves the global RNG alone
+            worker_init_fn=checkpoint.ignore_sigterm_in_worker if cfg.workers else None)
 
-def _all_agree(flag: bool, world: int, device) -> bool:
-    """True on every rank when any rank says so (DDP ranks stop at the same step)."""
-    if world == 1:
-        return flag
-    t = torch.tensor([1 if flag else 0], device=device)
-    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
-    return bool(int(t))
+    def train_step(self, batch, state) -> float:
+        cfg, device, t = self.cfg, self.device, self.t_idx
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=self.use_amp):
+            pred = self.net(**model_inputs(batch, device)).predicted_depth
+        pred = pred.float()
+        m = batch["masks"].to(device)
+        gt, present = batch["depth"].to(device), batch["box_present"].to(device)
+        loss = cfg.silog_weight * losses.box_loss(pred, gt, m[:, t], m[:, 3], present, cfg.box_mode,
+                                                  cfg.silog_lambda, cfg.box_lambda)
+        if cfg.l1_weight or cfg.ssim_weight:
+            supervised = losses.supervised_mask(m[:, t], m[:, 3], present, cfg.box_mode)
+            if cfg.l1_weight:  # paper 002: 10·SiLog + L1, on each frame's own depth kind
+                loss = loss + cfg.l1_weight * losses.masked_l1(pred, gt, supervised)
+            if cfg.ssim_weight:
+                loss = loss + cfg.ssim_weight * losses.ssim_loss(pred, gt, supervised,
+                                                                 cfg.depth_range[1] - cfg.depth_range[0])
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.sched.step()
+        return float(loss.detach())
+
+    def validate(self, epoch: int) -> dict:
+        return validate(self.core, self.val_ds, self.cfg, self.device)
+
+    def save_best(self, directory: Path, epoch: int, metrics: dict) -> None:
+        save_best(directory, self.core, self.info, self.cfg, epoch, metrics)
+
+    def save_latest(self, directory: Path) -> None:
+        base = self.core.get_base_model() if hasattr(self.core, "get_base_model") else self.core
+        base.config.save_pretrained(str(directory))
+
+    def state_dict(self) -> dict:
+        return {"scheduler": self.sched.state_dict()}
+
+    def load_state_dict(self, doc: dict) -> None:
+        self.sched.load_state_dict(doc["scheduler"])
+
+    def epoch_scalars(self) -> dict:
+        return {"lr_encoder": self.opt.param_groups[0]["lr"]}
+
+    def describe(self, row: dict) -> str:
+        return (f"train loss {row['train_loss']:.4f}, val RMSE per image {row['val_rmse_per_image']:.4f} m (pooled"
+                f" {row['val_rmse_pooled']:.4f} m), val SiLog {row['val_silog']:.4f}, invalid"
+                f" {row['invalid_pixels']}/{row['val_pixels']}")
 
 
 def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, resume: bool = False,
@@ -292,6 +280,8 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
     """Train; returns the summary (also written to RUN/summary.json). ``max_steps`` stops (with a latest
     checkpoint) after that many optimizer steps in all, for tests and time-boxed jobs. SIGTERM stops the
     run at the end of the current step, after saving ``latest/``: the summary says ``stopped = "sigterm"``."""
+    from orchardgen.train import heads
+
     run = Path(run_dir)
     if cfg.select not in SELECT:
         raise InputError(f"[train] select: must be one of {', '.join(SELECT)}, got {cfg.select!r}")
@@ -300,184 +290,29 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
     if device == "cuda" and world > 1:
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
     if resume:
-        cfg = resumed_config(run, cfg)
+        runs.check_resume(run, STAGE, cfg.to_dict(), DA2Learner.resumable)
+    head = heads.for_config(cfg)
     torch.manual_seed(cfg.seed)
     model, info = make_model(cfg, weights)
     model.to(device).train()
     n_train, n_total = trainable_parameters(model)
-    groups = param_groups(model, cfg)
-    opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
-
-    camera_order = cfg.sh_order if cfg.adapter == "daa" else None  # the adapters' camera embedding
-
-    def datasets(epoch):
-        sets = cfg.curriculum_camera_sets if epoch < cfg.curriculum_epochs else (cfg.camera_sets or None)
-        tr = ShardFrames(data_dir, cfg.train_split, cfg.size, cfg.seed, True, sets, cfg.shuffle_buffer,
-                         cfg.depth_range, rank, world, camera_order=camera_order, **frame_options(cfg))
-        tr.set_epoch(epoch)
-        return tr
-
-    spe = [steps_per_epoch(datasets(e), cfg.batch_size) for e in range(cfg.epochs)]
-    if cfg.max_steps_per_epoch:
-        spe = [min(s, cfg.max_steps_per_epoch) for s in spe]
-    total_steps = sum(spe)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda step: max(0.0, 1.0 - step / max(total_steps, 1)) ** cfg.poly_power)
-    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "select": cfg.select, "best": None,
-             "best_epoch": None, "bad_epochs": 0, "history": [], "epoch_loss_sum": 0.0, "stopped": None}
-    if resume:
-        doc = load_latest(run, model, opt, sched)
-        was = doc.get("select", "silog")  # runs from before the key selected on SiLog
-        if was != cfg.select:
-            raise InputError(f"--resume: {run} selects best/ on {was}, the configuration on {cfg.select};"
-                             f" set [train] select = \"{was}\" to resume it")
-        state.update(doc)
-        if state["best"] is not None and state["best_epoch"] is None and state["history"]:  # an older run
-            state["best_epoch"] = min(state["history"], key=lambda h: h.get("val_silog", math.inf))["epoch"]
+    opt = torch.optim.AdamW(param_groups(model, cfg), weight_decay=cfg.weight_decay)
+    core = model
     if world > 1:
         # Some DINOv2 parameters (the mask token) take no part in a depth forward pass.
         model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-    core = model.module if world > 1 else model
-    val_ds = ShardFrames(data_dir, cfg.val_split, cfg.size, cfg.seed, False, cfg.camera_sets or None, 0,
-                         cfg.depth_range, camera_order=camera_order, **frame_options(cfg)) if rank == 0 else None
+    learner = DA2Learner(core, model, opt, cfg, data_dir, info, head, rank, world, device)
+    fit.start(run, learner, cfg.to_dict(), data_dir, {"model_info": info, "world_size": world,
+                                                      "split": split_record(data_dir, cfg)}, resume)
     if rank == 0:
-        run.mkdir(parents=True, exist_ok=True)
-        atomic.write_text(run / "run_config.json", json.dumps({"config": cfg.to_dict(), "data": str(Path(data_dir).resolve()),
-                                                           "model_info": info, "world_size": world,
-                                                           "split": split_record(data_dir, cfg)}, indent=1))
         log.info(f"model {info['source']} ({'pretrained' if info.get('pretrained') else 'NOT pretrained'}):"
-                 f" {n_train:,} of {n_total:,} parameters trainable; {total_steps} steps over {cfg.epochs} epochs")
-        if cfg.head == "bins":
-            from orchardgen.train.bins import describe
-
-            log.info(describe(model, cfg.bins_relative_epochs))
-        if cfg.adapter == "daa":
-            from orchardgen.train.daa import describe as describe_daa
-
-            log.info(describe_daa(model))
-    use_amp = cfg.amp and device == "cuda"
-    t_idx = TARGET_INDEX[cfg.target]
-    select_key = SELECT[cfg.select]
-    stopped = None
-    t0 = time.perf_counter()
-    steps_now = 0
-    saved_at = None  # the (epoch, step in epoch, global step) latest/ holds, so nothing is saved twice
-
-    def checkpoint_now():
-        nonlocal saved_at
-        here = (state["epoch"], state["step_in_epoch"], state["global_step"])
-        if rank == 0 and saved_at != here:
-            save_latest(run, core, opt, sched, dict(state))
-        saved_at = here
-
-    bar = None
-    if progress and rank == 0:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total_steps, initial=state["global_step"], unit="step", dynamic_ncols=True,
-                   disable=not os.isatty(2))
-    with checkpoint.StopOnSignal() as signals:
-        while state["epoch"] < cfg.epochs and state["stopped"] is None and stopped is None:
-            epoch = state["epoch"]
-            if cfg.head == "bins":  # two-stage schedule: the metric branch joins after the relative epochs
-                from orchardgen.train.bins import set_metric_branch
-
-                set_metric_branch(model, epoch >= cfg.bins_relative_epochs)
-            if state["step_in_epoch"] < spe[epoch]:
-                ds = datasets(epoch)
-                ds.skip_batches(state["step_in_epoch"], cfg.batch_size)  # consumed before a resume
-                loader = torch.utils.data.DataLoader(
-                    ds, batch_size=cfg.batch_size, num_workers=cfg.workers, drop_last=True,
-                    generator=torch.Generator().manual_seed(cfg.seed),  # leaves the global RNG alone
-                    worker_init_fn=checkpoint.ignore_sigterm_in_worker if cfg.workers else None)
-                for batch in loader:
-                    with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=use_amp):
-                        pred = model(**model_inputs(batch, device)).predicted_depth
-                    pred = pred.float()
-                    m = batch["masks"].to(device)
-                    loss = cfg.silog_weight * losses.box_loss(pred, batch["depth"].to(device), m[:, t_idx], m[:, 3],
-                                                              batch["box_present"].to(device), cfg.box_mode,
-                                                              cfg.silog_lambda, cfg.box_lambda)
-                    if cfg.l1_weight:  # paper 002: 10·SiLog + L1, on each frame's own depth kind
-                        loss = loss + cfg.l1_weight * losses.masked_l1(
-                            pred, batch["depth"].to(device), losses.supervised_mask(
-                                m[:, t_idx], m[:, 3], batch["box_present"].to(device), cfg.box_mode))
-                    if cfg.ssim_weight:
-                        loss = loss + cfg.ssim_weight * losses.ssim_loss(
-                            pred, batch["depth"].to(device), losses.supervised_mask(
-                                m[:, t_idx], m[:, 3], batch["box_present"].to(device), cfg.box_mode),
-                            cfg.depth_range[1] - cfg.depth_range[0])
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    opt.step()
-                    sched.step()
-                    state["step_in_epoch"] += 1
-                    state["global_step"] += 1
-                    state["epoch_loss_sum"] += float(loss.detach())
-                    steps_now += 1
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4f}")
-                    if cfg.checkpoint_every and state["global_step"] % cfg.checkpoint_every == 0:
-                        checkpoint_now()
-                    if _all_agree(signals.requested is not None, world, device):
-                        stopped = "sigterm"
-                        break
-                    if max_steps is not None and steps_now >= max_steps:
-                        stopped = "max_steps"
-                        break
-                    if state["step_in_epoch"] >= spe[epoch]:
-                        break
-                del loader  # its workers end here
-            if stopped == "sigterm" or (stopped is not None and state["step_in_epoch"] < spe[epoch]):
-                break  # a SIGTERM leaves the epoch's validation to the resumed run
-            # End of an epoch: validate, record, early stopping, checkpoint.
-            stop_early = False
-            if rank == 0:
-                v = validate(core, val_ds, cfg, device)
-                value = v[select_key]
-                improved = state["best_epoch"] is None or (
-                    math.isfinite(value) and not (state["best"] is not None and math.isfinite(state["best"])
-                                                  and value >= state["best"]))
-                if improved:
-                    state["best"], state["best_epoch"] = value, epoch
-                    state["bad_epochs"] = 0
-                    save_best(run, core, info, cfg, epoch, {**v, "select": cfg.select, "val_selected": value})
-                else:
-                    state["bad_epochs"] += 1
-                row = {"epoch": epoch, "steps": state["global_step"],
-                       "train_loss": state["epoch_loss_sum"] / max(state["step_in_epoch"], 1),
-                       "lr_encoder": opt.param_groups[0]["lr"], **v, "select": cfg.select, "val_selected": value,
-                       "best_epoch": state["best_epoch"], "seconds": time.perf_counter() - t0}
-                state["history"].append(row)
-                log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val RMSE per image"
-                         f" {v['val_rmse_per_image']:.4f} m (pooled {v['val_rmse_pooled']:.4f} m), val SiLog"
-                         f" {v['val_silog']:.4f}, invalid {v['invalid_pixels']}/{v['val_pixels']}"
-                         + (" (best)" if improved else ""))
-                _write_metrics(run, state["history"])
-                stop_early = state["bad_epochs"] >= cfg.patience
-            state["epoch"] += 1
-            state["step_in_epoch"] = 0
-            state["epoch_loss_sum"] = 0.0
-            stop = torch.tensor([1 if stop_early else 0], device=device)
-            if world > 1:
-                torch.distributed.broadcast(stop, 0)  # every rank stops together
-            if int(stop):
-                state["stopped"] = "early_stopping"
-            checkpoint_now()
-            if stopped is None and _all_agree(signals.requested is not None, world, device):
-                stopped = "sigterm"
-    if bar is not None:
-        bar.close()
-    stopped = stopped or state["stopped"] or "epochs"
-    checkpoint_now()
-    best_row = next((h for h in state["history"] if h["epoch"] == state["best_epoch"]), None)
-    summary = {"stopped": stopped, "global_step": state["global_step"], "epoch": state["epoch"],
-               "select": cfg.select, "best_epoch": state["best_epoch"], "best_value": state["best"],
-               "best_val": best_row, "trainable_parameters": n_train, "parameters": n_total,
-               "model_info": info, "history": state["history"]}
+                 f" {n_train:,} of {n_total:,} parameters trainable; {sum(learner.spe)} steps over {cfg.epochs}"
+                 " epochs")
+        line = head.describe(core, cfg)
+        if line:
+            log.info(line)
+    state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps, progress=progress)
+    s = fit.summary(learner, state, reason, n_train, n_total, {"model_info": info})
     if rank == 0:
-        atomic.write_text(run / "summary.json", json.dumps(summary, indent=1, default=float) + "\n")
-    if stopped == "sigterm" and rank == 0:
-        log.warning(f"SIGTERM: saved {run / 'latest'} at step {state['global_step']}; continue with --resume")
-    return summary
+        s.write(run / runs.SUMMARY)
+    return s.to_json()

@@ -1,0 +1,163 @@
+"""One kill-and-resume harness for the three learners (DA2 fine-tuning, refiners, self-supervised): each CLI is
+SIGKILLed mid-epoch as a real subprocess, resumed with --resume, and its best weights, metrics (epochs.jsonl,
+steps.jsonl, summary.json) and predictions equal an uninterrupted run's bit for bit."""
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from tests.conftest import ROOT, run_process  # noqa: E402
+from tests.test_selfsup import DATASET, SCENE  # noqa: E402
+
+pytestmark = [pytest.mark.blender, pytest.mark.slow]  # rendered datasets, several subprocesses a learner
+
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+PRED_IN = "learn_resume_in"
+
+
+@dataclasses.dataclass
+class Case:
+    """A learner as the harness drives it: its train and predict command lines and its configuration."""
+
+    name: str
+    data: object
+    train: list  # argv after `orchardgen`, without --out
+    predict: list  # argv after `orchardgen`, without --run and --name
+    config: str
+    steps: int  # optimizer steps of the whole run
+
+
+def cli(*args, check=True):
+    res = subprocess.run([sys.executable, "-m", "orchardgen.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                         text=True, env={**os.environ, **ONE_THREAD}, timeout=600)
+    assert not check or res.returncode == 0, res.stderr[-3000:]
+    return res
+
+
+def kill_mid_epoch(argv, run, timeout=300):
+    """Start the training CLI, SIGKILL it once latest/ holds a step inside an epoch; the state it left."""
+    proc = subprocess.Popen([sys.executable, "-m", "orchardgen.cli", *map(str, argv)], cwd=ROOT,
+                            env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while True:
+        p = run / "latest" / "train_state.json"
+        try:
+            state = json.loads(p.read_text())
+            if state["step_in_epoch"] > 0:
+                break
+        except (OSError, ValueError):
+            pass
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    return state
+
+
+def jsonl(path, drop=("seconds",)):
+    return [{k: v for k, v in json.loads(line).items() if k not in drop} for line in path.read_text().splitlines()]
+
+
+def predictions(data, name):
+    from orchardgen import dataset
+    from orchardgen.depth.predictions import PredictionSet
+
+    ps = PredictionSet(data, name)
+    return {(e["task_id"], fid): a for e in dataset.open(data).shards for fid, a in ps.iter_task(e["task_id"])
+            if (data / "predictions" / name).is_dir()}
+
+
+def assert_same(case: Case, a, b):
+    from safetensors.torch import load_file
+
+    x, y = load_file(str(a / "best" / "model.safetensors")), load_file(str(b / "best" / "model.safetensors"))
+    assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x), case.name
+    assert jsonl(a / "epochs.jsonl") == jsonl(b / "epochs.jsonl")
+    assert jsonl(a / "steps.jsonl") == jsonl(b / "steps.jsonl") and len(jsonl(a / "steps.jsonl")) == case.steps
+    assert json.loads((a / "summary.json").read_text()) == json.loads((b / "summary.json").read_text())
+    got = []
+    for run in (a, b):
+        name = f"learn_resume_{case.name}_{run.name}"
+        cli(*case.predict, "--run", run, "--name", name)
+        got.append(predictions(case.data, name))
+        shutil.rmtree(case.data / "predictions" / name)
+    assert got[0].keys() == got[1].keys() and got[0]
+    for k in got[0]:
+        assert np.array_equal(got[0][k], got[1][k]), k
+
+
+@pytest.fixture(scope="module")
+def seq_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("learn_seq")
+    (d / "scene.toml").write_text(SCENE)
+    (d / "data.toml").write_text(DATASET)
+    res = run_process("dataset", "build", d / "data.toml", "--out", d / "data")
+    assert res.returncode == 0, res.stderr
+    return d / "data"
+
+
+@pytest.fixture(scope="module")
+def refine_input(ref):
+    from orchardgen import dataset
+    from orchardgen.depth.predictions import Writer
+
+    ds = dataset.open(ref)
+    rng = np.random.default_rng(0)
+    with Writer(ref, PRED_IN, "metric", {"test": True}) as w:
+        for e in ds.shards:
+            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
+                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
+        w.finish([], [])
+    yield PRED_IN
+    shutil.rmtree(ref / "predictions" / PRED_IN, ignore_errors=True)
+
+
+def case(name, ref, seq, pred, cfg) -> Case:
+    if name == "da2":
+        return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
+                    ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
+                    'schema = "orchardgen.train/1"\n[model]\ninit = "tiny"\n[data]\nsize = 28\nbatch_size = 2\n'
+                    'shuffle_buffer = 4\n[optim]\nlr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n',
+                    8)
+    if name == "refine":
+        return Case(name, ref, ["refine", "train", "--data", ref, "--pred", pred, "--config", cfg],
+                    ["refine", "predict", "--data", ref, "--split", "val"],
+                    'schema = "orchardgen.refine/1"\nbase = 8\nlevels = 2\nwidth = 80\nheight = 56\nlr = 3e-3\n'
+                    'warmup_steps = 2\nepochs = 3\npatience = 3\ncheckpoint_every = 1\n', 6)
+    return Case(name, seq, ["selfsup", "train", "--data", seq, "--config", cfg, "--size", "64x48", "--device", "cpu"],
+                ["selfsup", "predict", "--data", seq, "--split", "val", "--device", "cpu"],
+                'schema = "orchardgen.selfsup/1"\nbase = 8\npose_base = 8\nbatch = 2\nepochs = 2\nlr = 2e-3\n'
+                'patience = 2\ncheckpoint_every = 1\n', 12)
+
+
+@pytest.mark.parametrize("learner", ["da2", "refine", "selfsup"])
+def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(learner, request, tmp_path):
+    ref = request.getfixturevalue("ref") if learner != "selfsup" else None
+    seq = request.getfixturevalue("seq_data") if learner == "selfsup" else None
+    pred = request.getfixturevalue("refine_input") if learner == "refine" else None
+    cfg = tmp_path / "learner.toml"
+    c = case(learner, ref, seq, pred, cfg)
+    cfg.write_text(c.config)
+    base, run = tmp_path / "base", tmp_path / "killed"
+    cli(*c.train, "--out", base)
+    state = kill_mid_epoch([*c.train, "--out", run], run)
+    assert 0 < state["step"] < c.steps and not (run / "summary.json").exists()  # it really was cut short
+    cli(*c.train, "--out", run, "--resume")
+    assert_same(c, base, run)
+    # resuming with a setting the stage does not let change is refused, naming the setting
+    res = cli(*c.train, "--out", run, "--resume", *(["--seed", "7"] if learner != "da2" else ["--split-seed", "3"]),
+              check=False)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert ("seed = " in res.stderr) and "--resume" in res.stderr
