@@ -140,8 +140,8 @@ def test_saved_models_load_with_their_smoothing_and_old_files_as_each(tmp_path):
         torch.manual_seed(1)
         m = LiteFPNDepth(_tiny(), width=16, smoothing=smoothing).eval()
         run = tmp_path / smoothing
-        run.mkdir()
-        save_best(run, m, {"source": "tiny", "pretrained": False}, TrainConfig(head="lite_fpn", lite_fpn_width=16,
+        (run / "best").mkdir(parents=True)
+        save_best(run / "best", m, {"source": "tiny", "pretrained": False}, TrainConfig(head="lite_fpn", lite_fpn_width=16,
                   lite_fpn_smoothing=smoothing), 0, {"val_rmse_per_image": 1.0})
         meta = run / "best" / "orchardgen.json"
         info = json.loads(meta.read_text())["model_info"]
@@ -158,18 +158,26 @@ def test_saved_models_load_with_their_smoothing_and_old_files_as_each(tmp_path):
             assert torch.equal(loaded.eval()(pixel_values=x).predicted_depth, want)
 
 
-def test_resume_keeps_the_runs_recorded_adapter_shape(tmp_path):
+def test_resume_refuses_another_adapter_shape_and_older_runs(tmp_path):
+    """The recorded adapter settings are not adopted any more: a resume that changes one is refused, naming it;
+    a run folder from before the run-config schema is refused as an older release."""
+    from orchardgen.errors import InputError
+    from orchardgen.learn import run as runs
     from orchardgen.train.config import TrainConfig
-    from orchardgen.train.loop import resumed_config
+    from orchardgen.train.loop import DA2Learner
 
-    old = TrainConfig(head="lite_fpn", lora=True).to_dict()
-    del old["lite_fpn_smoothing"], old["lora_targets"]  # a run from before the options, alpha 8 then
-    old["lora_alpha"] = 8
-    (tmp_path / "run_config.json").write_text(json.dumps({"config": old}))
-    cfg = resumed_config(tmp_path, TrainConfig(head="lite_fpn", lora=True, lora_targets="qkvo"))
-    assert (cfg.lite_fpn_smoothing, cfg.lora_targets, cfg.lora_alpha_effective) == ("each", "qkv", 8)
-    assert resumed_config(tmp_path, TrainConfig(head="lite_fpn", lora=True, lora_alpha=2)).lora_alpha == 2
-    assert resumed_config(tmp_path / "none", TrainConfig()) == TrainConfig()
+    was = TrainConfig(head="lite_fpn", lora=True)
+    runs.RunConfig(stage="da2", config=runs.finite(was.to_dict()), data="d").write(tmp_path / "run_config.json")
+    runs.check_resume(tmp_path, "da2", TrainConfig(head="lite_fpn", lora=True, patience=9).to_dict(),
+                      DA2Learner.resumable)
+    for change, key in ((dict(lora_targets="qkvo"), "lora_targets"), (dict(lora_alpha=2), "lora_alpha"),
+                        (dict(lite_fpn_smoothing="each"), "lite_fpn_smoothing"), (dict(epochs=9), "epochs")):
+        with pytest.raises(InputError, match=f"was started with {key} = "):
+            runs.check_resume(tmp_path, "da2", TrainConfig(head="lite_fpn", lora=True, **change).to_dict(),
+                              DA2Learner.resumable)
+    (tmp_path / "run_config.json").write_text(json.dumps({"config": was.to_dict()}))  # an older release's
+    with pytest.raises(InputError, match="older release"):
+        runs.check_resume(tmp_path, "da2", was.to_dict(), DA2Learner.resumable)
 
 
 def _bench():

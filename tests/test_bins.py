@@ -213,8 +213,8 @@ def test_save_load_gives_identical_outputs_and_lora_keeps_the_head_trainable(tmp
         with torch.no_grad():
             want = model(pixel_values=x).predicted_depth
         run = tmp_path / f"run{branch}"
-        run.mkdir()
-        save_best(run, model, {"source": "tiny", "pretrained": False}, cfg, 0, {"val_rmse_per_image": 1.0})
+        (run / "best").mkdir(parents=True)
+        save_best(run / "best", model, {"source": "tiny", "pretrained": False}, cfg, 0, {"val_rmse_per_image": 1.0})
         doc = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
         assert doc["head"] == "bins" and doc["bins"] == 24 and doc["bins_spacing"] == "log"
         assert doc["bins_range"] == [0.2, 6.0] and doc["bins_metric_branch"] is branch

@@ -301,7 +301,7 @@ def test_train_predict_eval_on_rendered_fisheye_frames(fisheye_data, tmp_path):
     assert len(h) == 2 and h[1]["train_loss"] < h[0]["train_loss"]
     assert h[1]["val_rmse_per_image"] < h[0]["val_rmse_per_image"]
     assert "distortion-aware adapters" in res.stderr and "ScaleFormer head" in res.stderr
-    c = summary["model_info"]
+    c = summary["record"]["model_info"]
     assert summary["trainable_parameters"] == sum(p.numel() for p in daa.DistortionAwareAdapters(
         4, 32, 16, 32, (37, 37)).parameters()) + sum(p.numel() for p in daa.ScaleFormerHead(32).parameters())
     assert c["adapter"] == "daa" and c["head"] == "scaleformer"

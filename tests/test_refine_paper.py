@@ -270,24 +270,25 @@ def test_paper_run_trains_batches_records_counts_and_resumes(ref, inputs, tmp_pa
         s = train(ref, cfg, tmp_path / "a")
     counts = parameter_counts(build(cfg))
     assert any(f"{counts['trainable']:,} trainable parameters, 0 frozen" in r.getMessage() for r in caplog.records)
-    doc = json.loads((tmp_path / "a" / "config.json").read_text())
-    assert doc["parameters"] == counts and doc["arch"] == "paper" and doc["batch_size"] == 2
-    assert (s["trainable_parameters"], s["frozen_parameters"], s["arch"]) == (counts["trainable"], 0, "paper")
+    doc = json.loads((tmp_path / "a" / "run_config.json").read_text())
+    assert doc["record"]["parameters"] == counts and doc["config"]["arch"] == "paper" and doc["config"]["batch_size"] == 2
+    assert (s["trainable_parameters"], s["record"]["frozen_parameters"], s["record"]["arch"]) == (
+        counts["trainable"], 0, "paper")
     assert s["step"] == 2 * spe and [h["steps"] for h in s["history"]] == [spe, 2 * spe]
     st = _train_state(tmp_path / "a")
     g = st["optimizer"]["param_groups"][0]
     assert g["weight_decay"] == 1e-4 and g["lr"] == pytest.approx(lr_at(cfg, 2 * spe - 1, spe)) == 3e-3
-    # Interrupted after one step (mid-epoch: groups_in_epoch counts groups, not steps), then resumed.
+    # Interrupted after one step (mid-epoch: a resume leaves out step_in_epoch × batch_size groups), then resumed.
     train(ref, cfg, tmp_path / "b", max_steps=1)
     st = _train_state(tmp_path / "b")
-    assert (st["step"], st["step_in_epoch"], st["groups_in_epoch"]) == (1, 1, 2)
+    assert (st["step"], st["step_in_epoch"]) == (1, 1)
     assert st["optimizer"]["param_groups"][0]["lr"] == pytest.approx(lr_at(cfg, 0, spe)) == pytest.approx(3e-3 / spe)
     train(ref, cfg, tmp_path / "b", resume=True)
     a = load_file(str(tmp_path / "a" / "latest" / "model.safetensors"))
     b = load_file(str(tmp_path / "b" / "latest" / "model.safetensors"))
     assert a.keys() == b.keys() and any("running_mean" in k for k in a)  # BatchNorm statistics saved too
     assert all(torch.equal(a[k], b[k]) for k in a)
-    # The run's config.json (with its parameter counts) loads back for predict.
+    # The run's run_config.json (with its parameter counts) loads back for predict.
     from orchardgen.refine.train import load_run
 
     model, back = load_run(tmp_path / "a")
@@ -303,10 +304,10 @@ def test_paper_dino_run_says_not_pretrained_and_counts_frozen(ref, inputs, tmp_p
     with caplog.at_level(logging.INFO, logger="orchardgen.refine"):
         s = train(ref, cfg, tmp_path / "d", max_steps=1)
     frozen = sum(p.numel() for p in tiny_dino().parameters())
-    assert s["frozen_parameters"] == frozen and s["trainable_parameters"] > 0
+    assert s["record"]["frozen_parameters"] == frozen and s["trainable_parameters"] > 0
     msgs = [r.getMessage() for r in caplog.records]
     assert any("NOT PRETRAINED" in m for m in msgs) and any(f"{frozen:,} frozen" in m for m in msgs)
-    assert json.loads((tmp_path / "d" / "config.json").read_text())["parameters"]["frozen"] == frozen
+    assert json.loads((tmp_path / "d" / "run_config.json").read_text())["record"]["parameters"]["frozen"] == frozen
 
 
 @pytest.mark.blender
@@ -321,7 +322,8 @@ def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
                       "--dino", "tiny", "--calib", calib, "--seeds", "3")
     assert res.returncode == 0, res.stderr
     for model in ("cnn", "dino"):
-        doc = json.loads((out / "runs" / f"{model}_rgbd_p1_fusion_s3" / "config.json").read_text())
+        run_doc = json.loads((out / "runs" / f"{model}_rgbd_p1_fusion_s3" / "run_config.json").read_text())
+        doc = {**run_doc["config"], "parameters": run_doc["record"]["parameters"]}
         assert (doc["model"], doc["arch"], doc["lr"], doc["epochs"], doc["patience"], doc["width"], doc["height"],
                 doc["dino"], doc["calib"], doc["seed"]) == (model, "paper", 0.002, 1, 1, 112, 112, "tiny", str(calib), 3)
         assert doc["parameters"]["trainable"] > 0

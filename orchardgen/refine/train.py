@@ -304,7 +304,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
 
     from orchardgen import dataset
     from orchardgen.depth.metrics import FLOOR_M, MetricAccumulator
-    from orchardgen.depth.predictions import Writer
+    from orchardgen.learn.predict import write_set
     from orchardgen.refine.config import SCORE_AT
 
     model, cfg = load_run(run_dir)
@@ -322,10 +322,11 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
         splits = [split] if split else sorted(ds.splits)
     by_split, draw = split_entries(data_dir, splits, split_draw)
     scores = {}
-    source = {"refine_run": str(Path(run_dir).resolve()), "model": cfg.model, "pairs": cfg.pairs,
-              "fusion": cfg.fusion, "inputs": cfg.inputs, "input_predictions": cfg.pred,
-              "working_size": [cfg.width, cfg.height], "upsampling": "nearest", "split_draw": draw}
-    with Writer(data_dir, name, "metric", source) as w:
+    source = {"model": cfg.model, "pairs": cfg.pairs, "fusion": cfg.fusion, "inputs": cfg.inputs,
+              "input_predictions": cfg.pred, "working_size": [cfg.width, cfg.height], "upsampling": "nearest",
+              "split_draw": draw}
+
+    def tasks():
         for sp in splits:
             acc = MetricAccumulator(FLOOR_M)
             for e in by_split[sp]:
@@ -343,9 +344,8 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
                     score_target(acc, pred, g, cfg.target, score_at)
                     W, H = sizes[g["frame_ids"][0]]
                     out[g["frame_ids"][0]] = cv2.resize(pred, (W, H), interpolation=cv2.INTER_NEAREST)
-                ordered = [(fid, out[fid]) for fid in sizes if fid in out]
-                if ordered:
-                    w.write_task(e["task_id"], iter(ordered))
+                yield e["task_id"], [(fid, out[fid]) for fid in sizes if fid in out]
             scores[sp] = {k: None if isinstance(v, float) and not math.isfinite(v) else v  # strict JSON
                           for k, v in score_doc(acc, score_at, cfg.target).items()}
-        return w.finish([], [], {"refine_score": scores})
+
+    return write_set(run_dir, STAGE, data_dir, name, source, tasks(), lambda: {"refine_score": scores})

@@ -10,17 +10,16 @@ of the split's sequences against the rendered poses is recorded in ``predictions
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
 from orchardgen import dataset
-from orchardgen.depth.predictions import Writer
 from orchardgen.errors import InputError
+from orchardgen.learn.predict import write_set
 from orchardgen.selfsup import data, poses
-from orchardgen.selfsup.train import _sequence_steps, load_run, predict_depth
+from orchardgen.selfsup.train import STAGE, _sequence_steps, load_run, predict_depth
 
 SCALES = ("none", "median")
 
@@ -37,34 +36,35 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, scale: str =
     if not shard_entries:
         raise InputError(f"{data_dir}: no shards in split(s) {', '.join(splits)}"
                          + (f" of camera sets {', '.join(cfg.camera_sets)}" if cfg.camera_sets else ""))
-    w = Writer(data_dir, name, "metric", {"selfsup_run": str(Path(run_dir).resolve()), "poses": cfg.poses,
-                                          "scale": scale, "cmoga": cfg.cmoga,
-                                          "working_size": [cfg.width, cfg.height]})
+    source = {"poses": cfg.poses, "scale": scale, "cmoga": cfg.cmoga, "working_size": [cfg.width, cfg.height]}
     per_seq = []
     size = (cfg.width, cfg.height)
-    with torch.no_grad():
-        for e in shard_entries:
-            frames = []
-            for f in ds.rows(e, columns=data.FRAME_COLUMNS):
-                p = data.prepare(f, size)
-                p.update(view=f["view"], shot=f["shot"], group_id=f["group_id"], full_gt=f["depth"])
-                frames.append(p)
-            rows = []
-            for i in range(0, len(frames), batch):
-                chunk = frames[i:i + batch]
-                rgb = torch.from_numpy(np.stack([f["rgb"] for f in chunk])).to(dev)
-                for f, d in zip(chunk, predict_depth(model, rgb, cfg).cpu().numpy()):
-                    h, wd = f["full_gt"].shape
-                    out = cv2.resize(d, (wd, h), interpolation=cv2.INTER_LINEAR)
-                    if scale == "median":
-                        g = f["full_gt"] > 0
-                        if g.any():
-                            out = out * float(np.median(f["full_gt"][g]) / np.median(out[g]))
-                    rows.append((f["frame_id"], out.astype(np.float32)))
-            w.write_task(e["task_id"], iter(rows))
-            if cfg.poses == "predicted":
-                for seq in data.frame_sequences(frames):
-                    if len(seq) > 1:
-                        per_seq.append(poses.sequence_errors(*_sequence_steps(model, frames, seq, dev)))
-    extra = {"pose_error": poses.summary(per_seq)} if per_seq else {}
-    return w.finish([], [], extra)
+
+    def tasks():
+        with torch.no_grad():
+            for e in shard_entries:
+                frames = []
+                for f in ds.rows(e, columns=data.FRAME_COLUMNS):
+                    p = data.prepare(f, size)
+                    p.update(view=f["view"], shot=f["shot"], group_id=f["group_id"], full_gt=f["depth"])
+                    frames.append(p)
+                rows = []
+                for i in range(0, len(frames), batch):
+                    chunk = frames[i:i + batch]
+                    rgb = torch.from_numpy(np.stack([f["rgb"] for f in chunk])).to(dev)
+                    for f, d in zip(chunk, predict_depth(model, rgb, cfg).cpu().numpy()):
+                        h, wd = f["full_gt"].shape
+                        out = cv2.resize(d, (wd, h), interpolation=cv2.INTER_LINEAR)
+                        if scale == "median":
+                            g = f["full_gt"] > 0
+                            if g.any():
+                                out = out * float(np.median(f["full_gt"][g]) / np.median(out[g]))
+                        rows.append((f["frame_id"], out.astype(np.float32)))
+                yield e["task_id"], rows
+                if cfg.poses == "predicted":
+                    for seq in data.frame_sequences(frames):
+                        if len(seq) > 1:
+                            per_seq.append(poses.sequence_errors(*_sequence_steps(model, frames, seq, dev)))
+
+    return write_set(run_dir, STAGE, data_dir, name, source, tasks(),
+                     lambda: {"pose_error": poses.summary(per_seq)} if per_seq else {})
