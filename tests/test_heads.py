@@ -41,7 +41,7 @@ def _load_toy(directory, info):
 
 TOY = heads.register(heads.Head("toy", make=heads.wrapping("toy", lambda m, cfg: ToyDepth(m), lambda m: {}),
                                 save=heads.save_config_and_weights, load=_load_toy,
-                                info=lambda m: {"toy_scale": float(m.scale)}, config_names=("toy",)))
+                                info=lambda m: {"toy_scale": float(m.scale.detach())}, config_names=("toy",)))
 
 
 def test_every_built_in_head_resolves_through_the_registry():

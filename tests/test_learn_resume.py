@@ -16,13 +16,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tests.conftest import ROOT, run_process  # noqa: E402
-from tests.test_selfsup import DATASET, SCENE  # noqa: E402
+from tests.conftest import ROOT  # noqa: E402
+from tests.test_refine_resume import inputs  # noqa: E402  (the refiner's input prediction set)
+from tests.test_selfsup import seq  # noqa: E402  (the rendered sequences)
+
+FIXTURES = (inputs, seq)  # the fixtures this module borrows, so that pytest finds them here
 
 pytestmark = [pytest.mark.blender, pytest.mark.slow]  # rendered datasets, several subprocesses a learner
 
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-PRED_IN = "learn_resume_in"
 
 
 @dataclasses.dataclass
@@ -75,8 +77,8 @@ def predictions(data, name):
     from orchardgen.depth.predictions import PredictionSet
 
     ps = PredictionSet(data, name)
-    return {(e["task_id"], fid): a for e in dataset.open(data).shards for fid, a in ps.iter_task(e["task_id"])
-            if (data / "predictions" / name).is_dir()}
+    return {(e["task_id"], fid): a for e in dataset.open(data).shards if e["split"] == "val"
+            for fid, a in ps.iter_task(e["task_id"])}
 
 
 def assert_same(case: Case, a, b):
@@ -96,32 +98,6 @@ def assert_same(case: Case, a, b):
     assert got[0].keys() == got[1].keys() and got[0]
     for k in got[0]:
         assert np.array_equal(got[0][k], got[1][k]), k
-
-
-@pytest.fixture(scope="module")
-def seq_data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("learn_seq")
-    (d / "scene.toml").write_text(SCENE)
-    (d / "data.toml").write_text(DATASET)
-    res = run_process("dataset", "build", d / "data.toml", "--out", d / "data")
-    assert res.returncode == 0, res.stderr
-    return d / "data"
-
-
-@pytest.fixture(scope="module")
-def refine_input(ref):
-    from orchardgen import dataset
-    from orchardgen.depth.predictions import Writer
-
-    ds = dataset.open(ref)
-    rng = np.random.default_rng(0)
-    with Writer(ref, PRED_IN, "metric", {"test": True}) as w:
-        for e in ds.shards:
-            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
-                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
-        w.finish([], [])
-    yield PRED_IN
-    shutil.rmtree(ref / "predictions" / PRED_IN, ignore_errors=True)
 
 
 def case(name, ref, seq, pred, cfg) -> Case:
@@ -145,8 +121,8 @@ def case(name, ref, seq, pred, cfg) -> Case:
 @pytest.mark.parametrize("learner", ["da2", "refine", "selfsup"])
 def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(learner, request, tmp_path):
     ref = request.getfixturevalue("ref") if learner != "selfsup" else None
-    seq = request.getfixturevalue("seq_data") if learner == "selfsup" else None
-    pred = request.getfixturevalue("refine_input") if learner == "refine" else None
+    seq = request.getfixturevalue("seq") if learner == "selfsup" else None
+    pred = request.getfixturevalue("inputs") if learner == "refine" else None
     cfg = tmp_path / "learner.toml"
     c = case(learner, ref, seq, pred, cfg)
     cfg.write_text(c.config)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -74,6 +75,8 @@ class Logs:
         atomic.write_text(p, "".join(f"{x}\n" for x in kept))
         self._write_epochs(history)
         self._steps = p.open("a")
+        if not step:  # a new run: no curves of an attempt killed before its first checkpoint
+            shutil.rmtree(self.run / runs.TENSORBOARD, ignore_errors=True)
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(self.run / runs.TENSORBOARD), purge_step=step if step else None)
