@@ -289,7 +289,7 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cuda" and world > 1:
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
-    if resume:
+    if resume:  # before the model is built (a real encoder takes a while)
         runs.check_resume(run, STAGE, cfg.to_dict(), DA2Learner.resumable)
     head = heads.for_config(cfg)
     torch.manual_seed(cfg.seed)
