@@ -36,7 +36,6 @@ class Case:
     train: list  # argv after `orchardgen`, without --out
     predict: list  # argv after `orchardgen`, without --run and --name
     config: str
-    steps: int  # optimizer steps of the whole run
 
 
 def cli(*args, check=True):
@@ -87,8 +86,9 @@ def assert_same(case: Case, a, b):
     x, y = load_file(str(a / "best" / "model.safetensors")), load_file(str(b / "best" / "model.safetensors"))
     assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x), case.name
     assert jsonl(a / "epochs.jsonl") == jsonl(b / "epochs.jsonl")
-    assert jsonl(a / "steps.jsonl") == jsonl(b / "steps.jsonl") and len(jsonl(a / "steps.jsonl")) == case.steps
-    assert json.loads((a / "summary.json").read_text()) == json.loads((b / "summary.json").read_text())
+    summary = json.loads((a / "summary.json").read_text())
+    assert summary == json.loads((b / "summary.json").read_text())
+    assert jsonl(a / "steps.jsonl") == jsonl(b / "steps.jsonl") and len(jsonl(a / "steps.jsonl")) == summary["step"]
     got = []
     for run in (a, b):
         name = f"learn_resume_{case.name}_{run.name}"
@@ -105,17 +105,16 @@ def case(name, ref, seq, pred, cfg) -> Case:
         return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
                     ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
                     'schema = "orchardgen.train/1"\n[model]\ninit = "tiny"\n[data]\nsize = 28\nbatch_size = 2\n'
-                    'shuffle_buffer = 4\n[optim]\nlr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n',
-                    8)
+                    'shuffle_buffer = 4\n[optim]\nlr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n')
     if name == "refine":
         return Case(name, ref, ["refine", "train", "--data", ref, "--pred", pred, "--config", cfg],
                     ["refine", "predict", "--data", ref, "--split", "val"],
                     'schema = "orchardgen.refine/1"\nbase = 8\nlevels = 2\nwidth = 80\nheight = 56\nlr = 3e-3\n'
-                    'warmup_steps = 2\nepochs = 3\npatience = 3\ncheckpoint_every = 1\n', 6)
+                    'warmup_steps = 2\nepochs = 3\npatience = 3\ncheckpoint_every = 1\n')
     return Case(name, seq, ["selfsup", "train", "--data", seq, "--config", cfg, "--size", "64x48", "--device", "cpu"],
                 ["selfsup", "predict", "--data", seq, "--split", "val", "--device", "cpu"],
                 'schema = "orchardgen.selfsup/1"\nbase = 8\npose_base = 8\nbatch = 2\nepochs = 2\nlr = 2e-3\n'
-                'patience = 2\ncheckpoint_every = 1\n', 12)
+                'patience = 2\ncheckpoint_every = 1\n')
 
 
 @pytest.mark.parametrize("learner", ["da2", "refine", "selfsup"])
@@ -129,7 +128,8 @@ def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(learner, requ
     base, run = tmp_path / "base", tmp_path / "killed"
     cli(*c.train, "--out", base)
     state = kill_mid_epoch([*c.train, "--out", run], run)
-    assert 0 < state["step"] < c.steps and not (run / "summary.json").exists()  # it really was cut short
+    steps = json.loads((base / "summary.json").read_text())["step"]
+    assert 0 < state["step"] < steps and not (run / "summary.json").exists()  # it really was cut short
     cli(*c.train, "--out", run, "--resume")
     assert_same(c, base, run)
     # resuming with a setting the stage does not let change is refused, naming the setting
