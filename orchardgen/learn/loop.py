@@ -233,7 +233,8 @@ def summary(learner: Learner, state: State, reason: str, trainable: int, paramet
 
 def start(run_dir, learner: Learner, config: dict, data, record: dict, resume: bool) -> None:
     """Before :func:`fit`: a resumed run's configuration checked against its own (the stage's resume
-    policy), a new run's ``run_config.json`` written (rank 0)."""
+    policy; a stage also checks it before its first work, so that a refusal is the only output), and
+    ``run_config.json`` written (rank 0)."""
     run = Path(run_dir)
     if resume:
         runs.check_resume(run, learner.stage, config, learner.resumable)

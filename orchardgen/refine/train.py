@@ -245,7 +245,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
                          " to replace it")
     was = None
     if resume:
-        was = runs.read_config(run, STAGE, "--resume").record.get("split_draw")
+        was = runs.check_resume(run, STAGE, asdict(cfg), RESUMABLE_CHANGES).record.get("split_draw")  # before work
         if was is not None and not any(v is not None for v in (split_draw or {}).values()):
             split_draw = _draw_options(was)  # resumed on its own draw
     by_split, draw = split_entries(data_dir, (cfg.train_split, cfg.val_split), split_draw)

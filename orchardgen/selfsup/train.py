@@ -232,7 +232,7 @@ def train(data_dir, cfg: SelfsupConfig, run_dir, resume: bool = False, max_steps
               "pose": sum(p.numel() for p in model.pose.parameters()) if cfg.poses == "predicted" else 0}
     initial = None
     if resume:
-        initial = runs.read_config(run, STAGE, "--resume").record.get("initial")
+        initial = runs.check_resume(run, STAGE, cfg.to_dict(), learner.resumable).record.get("initial")
     elif val_entries:
         initial = evaluate(model, ds, val_entries, cfg, dev)
         log.info(f"initial: {_brief(initial)}")
