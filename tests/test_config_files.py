@@ -387,7 +387,11 @@ def test_refine_cli_reads_the_config_and_options_override_it(tmp_path, monkeypat
 
     def fake_train(data, cfg, out, resume=False, max_steps=None, **flags):
         seen["train"] = cfg
-        return {"stopped": "epochs", "step": 0, "best_val_loss": None, "trainable_parameters": 0}
+        from orchardgen.learn.run import RunSummary
+
+        return RunSummary(stage="refine", stopped="epochs", step=0, epoch=0, select=cfg.select, best_epoch=None,
+                          best_value=None, best_val=None, history=[], trainable_parameters=0, parameters=0,
+                          record={"score_at": cfg.score_at, "frozen_parameters": 0}).to_json()
 
     def fake_sweep(data, out, base, *axes, **flags):
         seen["sweep"] = (base, axes)
