@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from orchardgen.learn.logs import read_epochs  # noqa: E402
+
 torch = pytest.importorskip("torch")
 
 from orchardgen.errors import InputError  # noqa: E402
@@ -211,8 +213,8 @@ def test_save_load_gives_identical_outputs_and_lora_keeps_the_head_trainable(tmp
         with torch.no_grad():
             want = model(pixel_values=x).predicted_depth
         run = tmp_path / f"run{branch}"
-        run.mkdir()
-        save_best(run, model, {"source": "tiny", "pretrained": False}, cfg, 0, {"val_rmse_per_image": 1.0})
+        (run / "best").mkdir(parents=True)
+        save_best(run / "best", model, {"source": "tiny", "pretrained": False}, cfg, 0, {"val_rmse_per_image": 1.0})
         doc = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
         assert doc["head"] == "bins" and doc["bins"] == 24 and doc["bins_spacing"] == "log"
         assert doc["bins_range"] == [0.2, 6.0] and doc["bins_metric_branch"] is branch
@@ -267,7 +269,7 @@ def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_
     assert res.returncode == 0, res.stderr
     out = res.stdout + res.stderr
     assert "bins head (64 uniform bins" in out and "epoch 0 relative branch only" in out, out
-    history = json.loads((run / "metrics.json").read_text())
+    history = read_epochs(run)
     assert len(history) == 4 and history[-1]["train_loss"] < 0.8 * history[0]["train_loss"], history
     info = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
     assert info["head"] == "bins" and info["bins"] == 64

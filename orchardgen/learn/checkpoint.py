@@ -1,6 +1,6 @@
 """Training checkpoints without pickle: the model's weights, the optimizer's tensors and the torch RNG
-in safetensors, everything else (counters, history, optimizer hyper-parameters) in JSON. Used by the DA2
-training loop and the multi-view refiners, so both resume the same way.
+in safetensors, everything else (counters, history, optimizer hyper-parameters) in JSON. Written by the one
+training loop (:mod:`orchardgen.learn.loop`), so every learner resumes the same way.
 
 A killed job: checkpoints are written to a temporary directory and swapped in by renames, so a SIGKILL at
 any moment leaves a complete ``latest/`` (or, between the two renames, ``.old-latest/``, which
@@ -11,8 +11,6 @@ into a request the loop honours at its next safe point: it saves ``latest/`` and
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import shutil
@@ -23,7 +21,6 @@ from pathlib import Path
 import torch
 
 from orchardgen.errors import InputError
-
 
 class StopOnSignal:
     """While active, SIGTERM sets :attr:`requested` instead of ending the process (the previous handler
@@ -118,26 +115,3 @@ def load_state(directory: Path, model, opt) -> dict:
     opt.load_state_dict({"state": state, "param_groups": doc["optimizer"]["param_groups"]})
     torch.set_rng_state(tensors["torch_rng"])
     return doc
-
-
-def write_history(run: Path, history: list[dict]) -> None:
-    """A run's per-epoch history as ``metrics.csv`` and ``metrics.json`` (atomic), for DA2 training and refiners."""
-    from orchardgen import atomic
-
-    if not history:
-        return
-    keys = list(dict.fromkeys(k for h in history for k in h))  # a resumed older run may lack newer keys
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=keys, restval="", lineterminator="\n")
-    w.writeheader()
-    w.writerows(history)
-    atomic.write_text(run / "metrics.csv", buf.getvalue())
-    atomic.write_text(run / "metrics.json", json.dumps(history, indent=1, default=float) + "\n")
-
-
-def run_weights(run: Path, where: str) -> Path:
-    """A refiner or self-supervised run's weights: ``best.safetensors``, else ``latest/model.safetensors``."""
-    for w in (run / "best.safetensors", run / "latest" / "model.safetensors"):
-        if w.is_file():
-            return w
-    raise InputError(f"{where}: no weights (best.safetensors or latest/model.safetensors)")
