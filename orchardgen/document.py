@@ -7,6 +7,10 @@ with its ``schema`` key; :meth:`Document.read` reads it back and checks it: the 
 unknown key, every value of its declared type. A renamed or missing key is a one-line :class:`InputError`
 naming the file and the key, never a silent gap downstream. Non-finite floats are refused on writing (JSON
 has no NaN), naming the field: a value that may be undefined is declared ``float | None``.
+
+A field whose JSON key is not a Python name (``global``) says so in its metadata:
+``global_: Fit = field(metadata={"key": "global"})``. Fields named in ``OPTIONAL`` (each with a default of
+None) are left out of the JSON while None, and may be absent when read: a report's optional parts.
 """
 
 from __future__ import annotations
@@ -20,6 +24,11 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from orchardgen.errors import InputError
+
+
+def key_of(f: dataclasses.Field) -> str:
+    """The JSON key of a document field (its name unless its metadata says otherwise)."""
+    return f.metadata.get("key", f.name)
 
 
 def _show(v) -> str:
@@ -60,6 +69,8 @@ def _check(tp, v, where: str):
     if tp is float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise InputError(f"{where}: must be a number, got {_show(v)}")
+        if not math.isfinite(v):
+            raise InputError(f"{where}: must be a finite number, got {v}")
         return float(v)
     if tp is str:
         if not isinstance(v, str):
@@ -101,15 +112,32 @@ def _plain(v, where: str):
     return v
 
 
+def _defined(v):
+    """``v`` with non-finite floats as None and numpy scalars and arrays as plain values."""
+    if isinstance(v, Document):
+        return _defined(v._body(""))
+    if isinstance(v, dict):
+        return {str(k): _defined(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_defined(x) for x in v]
+    if hasattr(v, "tolist") and callable(v.tolist):  # numpy scalar or array
+        return _defined(v.tolist())
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
 @dataclasses.dataclass
 class Document:
     """Base of the stage documents (see the module notes). Subclasses are dataclasses with ``SCHEMA``."""
 
     SCHEMA: ClassVar[str] = ""
+    OPTIONAL: ClassVar[tuple[str, ...]] = ()
 
     def _body(self, where: str) -> dict:
-        return {f.name: _plain(getattr(self, f.name), f"{where}.{f.name}" if where else f.name)
-                for f in dataclasses.fields(self)}
+        return {key_of(f): _plain(getattr(self, f.name), f"{where}.{key_of(f)}" if where else key_of(f))
+                for f in dataclasses.fields(self)
+                if not (f.name in self.OPTIONAL and getattr(self, f.name) is None)}
 
     def to_json(self) -> dict:
         return {"schema": self.SCHEMA, **self._body("")}
@@ -131,7 +159,7 @@ class Document:
     @classmethod
     def _from(cls, doc: dict, where: str, nested: bool = False):
         hints = typing.get_type_hints(cls)
-        names = [f.name for f in dataclasses.fields(cls)]
+        names = [key_of(f) for f in dataclasses.fields(cls)]
         got = dict(doc)
         if not nested:
             schema = got.pop("schema", None)
@@ -145,13 +173,26 @@ class Document:
             raise InputError(f"{where}{sep}{unknown[0]}: unknown key (expected {', '.join(names)})")
         values = {}
         for f in dataclasses.fields(cls):
-            at = f"{where}{sep}{f.name}"
-            if f.name not in got:
+            key = key_of(f)
+            at = f"{where}{sep}{key}"
+            if key not in got:
                 if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
                     continue
                 raise InputError(f"{at}: missing")
-            values[f.name] = _check(hints[f.name], got[f.name], at)
-        return cls(**values)
+            values[f.name] = _check(hints[f.name], got[key], at)
+        out = cls(**values)
+        out.validate(where)
+        return out
+
+    def validate(self, where: str) -> None:
+        """Checks of values beyond their types (ranges, choices), raising a one-line InputError that names
+        ``where`` and the field; none by default."""
+
+    @classmethod
+    def of(cls, values: dict, where: str = "document"):
+        """The document of a stage's result ``values`` (a dict of its fields, JSON keys): non-finite floats
+        become None (undefined), numpy scalars plain numbers, and the whole is checked as a read would."""
+        return cls.from_json({"schema": cls.SCHEMA, **_defined(values)}, where)
 
     @classmethod
     def from_json(cls, doc, where: str = "document"):
@@ -160,8 +201,15 @@ class Document:
         return cls._from(doc, where)
 
     @classmethod
-    def read(cls, path):
+    def read(cls, path, option: str | None = None):
+        """The document in ``path``, checked; ``option``: the option that named the file, put before every
+        refusal (``--calib: FILE: global.alpha: missing``)."""
         from orchardgen.errors import read_json
 
         path = Path(path)
-        return cls.from_json(read_json(path, f"a {cls.SCHEMA} document"), str(path))
+        try:
+            return cls.from_json(read_json(path, f"a {cls.SCHEMA} document"), str(path))
+        except InputError as exc:
+            if option is None:
+                raise
+            raise InputError(f"{option}: {exc}") from None

@@ -29,6 +29,7 @@ from orchardgen.depth.metrics import FLOOR_M, RMSE
 from orchardgen.lsq import Accumulator, dot
 from orchardgen.errors import InputError
 from orchardgen.depth.predictions import PredictionSet
+from orchardgen.documents.calibration import Calibration
 
 PER_TREE_NOTE = ("per-tree fits use each tree's own ground truth: they cannot transfer to unseen trees and are"
                  " reported for analysis only")
@@ -414,7 +415,6 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
 
     split_of_tree = {e["tree_id"]: e.get("selected_as", e["split"]) for e in entries}
     doc = {
-        "schema": "orchardgen.calib/1",
         "orchardgen_version": __version__,
         "pred": pred_name, "kind": ps.kind, "space": spec.space, "mask": spec.mask,
         "config": spec.pre.to_dict(), "depth_kind": depth["depth_kind"], "floor_m": spec.floor,
@@ -451,8 +451,8 @@ def fit(data_dir, pred_name: str, spec: FitSpec, jobs: int = 1, val_split: str =
     return doc
 
 
-def apply(data_dir, calib: dict, pred_name: str, out_name: str, granularity: str = "global", force: bool = False,
-          where: str = "--calib") -> dict:
+def apply(data_dir, calib: Calibration, pred_name: str, out_name: str, granularity: str = "global",
+          force: bool = False, where: str = "--calib") -> dict:
     """Write a new (metric) prediction set: the calibration applied to every frame of ``pred_name``, after
     :func:`orchardgen.calib.provenance.check_provenance` (``force``: a mismatch is a warning). Pixels the fit
     maps to no positive depth are stored non-finite and counted (the manifest's ``calibration``); ``eval``
@@ -460,16 +460,15 @@ def apply(data_dir, calib: dict, pred_name: str, out_name: str, granularity: str
     from orchardgen.depth.predictions import Writer
 
     ps = PredictionSet(data_dir, pred_name)
-    if calib.get("kind") and calib["kind"] != ps.kind:
-        raise InputError(f"--calib: fitted on {calib['kind']} predictions, but {pred_name} holds {ps.kind}")
+    if calib.kind != ps.kind:
+        raise InputError(f"--calib: fitted on {calib.kind} predictions, but {pred_name} holds {ps.kind}")
     provenance.check_provenance(calib, data_dir, ps, force, where)
-    space = calib["space"]
-    g = (calib["global"]["alpha"], calib["global"]["beta"])
-    shots = {k: (v["alpha"], v["beta"]) for k, v in calib.get("per_shot", {}).get("shots", {}).items()}
+    space = calib.space
     if granularity not in ("global", "per_shot"):
         raise InputError(f"--granularity: must be global or per_shot, got {granularity!r}")
-    w = Writer(data_dir, out_name, "metric", {"calibrated_from": pred_name, "calib": {k: calib[k] for k in (
-        "space", "mask", "config", "global", "provenance") if k in calib}, "granularity": granularity})
+    body = calib.to_json()
+    w = Writer(data_dir, out_name, "metric", {"calibrated_from": pred_name, "calib": {k: body[k] for k in (
+        "space", "mask", "config", "global", "provenance")}, "granularity": granularity})
     from orchardgen import dataset
 
     ds = dataset.open(data_dir)
@@ -480,7 +479,7 @@ def apply(data_dir, calib: dict, pred_name: str, out_name: str, granularity: str
 
         def rows(e=e, shot_of=shot_of):
             for fid, p in ps.iter_task(e["task_id"]):
-                ab = shots.get(shot_of.get(fid), g) if granularity == "per_shot" else g
+                ab = calib.line(granularity, shot_of.get(fid))
                 d = cdata.calibrated_depth(p, *ab, space, ps.kind).astype(np.float32)
                 count["pixels"] += d.size
                 count["invalid"] += int(d.size - np.count_nonzero(np.isfinite(d)))

@@ -12,8 +12,8 @@
 
 :func:`check_provenance` is what ``calibrate apply``, ``anchor sweep --best`` and the refiner's ``--calib``
 call before using such a file: another dataset, another prediction set, or the same set rewritten since,
-is a one-line error; ``force`` turns it into a warning. A file without a ``provenance`` object (written by
-hand, or by an older orchardgen) is used with a warning that it could not be checked.
+is a one-line error; ``force`` turns it into a warning. The documents (:mod:`orchardgen.documents`) require
+the record: a file without one is refused when it is read.
 """
 
 from __future__ import annotations
@@ -66,21 +66,15 @@ def _field(prov: dict, part: str, key: str, where: str):
     return v
 
 
-def check_provenance(calib_doc: dict, data, pred, force: bool = False, where: str = "--calib") -> list[str]:
-    """Check that ``calib_doc`` (a calib.json, a best.json, ...) was made from the dataset ``data`` and the
+def check_provenance(calib_doc, data, pred, force: bool = False, where: str = "--calib") -> list[str]:
+    """Check that ``calib_doc`` (a document with a ``provenance`` record: a calib.json, a best.json, ...) was made from the dataset ``data`` and the
     prediction set ``pred`` (its name or an open :class:`~orchardgen.depth.predictions.PredictionSet`) as
     they are now. A mismatch is a one-line :class:`InputError` naming ``where``, or with ``force`` a warning;
     returns the mismatches found (empty: all agree)."""
     from orchardgen.depth.predictions import PredictionSet
 
     ps = pred if isinstance(pred, PredictionSet) else PredictionSet(data, pred)
-    prov = calib_doc.get("provenance") if isinstance(calib_doc, dict) else None
-    if prov is None:
-        log.warning(f"{where}: records no provenance (written by hand or by an older orchardgen): not checked"
-                    f" against dataset {data} and prediction set {ps.name}")
-        return []
-    if not isinstance(prov, dict):
-        raise InputError(f"{where}: provenance: must be an object")
+    prov = calib_doc.provenance
     problems = []
     ds_now = dataset_identity(data)
     ds_sha = _field(prov, "dataset", "manifest_sha256", where)

@@ -9,42 +9,19 @@ from pathlib import Path
 import click
 
 from orchardgen.commands.sensors import sensor_options
-from orchardgen.commands.types import FiniteFloat, finite, number_list, split_options
-from orchardgen.errors import InputError
+from orchardgen.commands.types import FiniteFloat, split_options
+from orchardgen.documents.parts import MAX_EROSION, mask_names
 
 log = logging.getLogger("orchardgen.calib")
-MASK_NAMES = ("trunk", "tree", "spur", "branch", "box")
-MASKS = click.Choice(list(MASK_NAMES))
-SPACES = ("depth", "inverse")
-#: Largest mask erosion radius (px): the disc kernel is (2r+1)² and a larger one erases any mask anyway.
-MAX_EROSION = 255
+MASKS = click.Choice(list(mask_names()))
 
 
-def _draw(split_seed, split_trees, val_fraction) -> dict:
-    """The --split-seed options as :func:`orchardgen.calib.fit.split_entries` takes them."""
-    return {"split_seed": split_seed, "split_trees": split_trees, "val_fraction": val_fraction}
+def _scoring(floor, depth_kind, train_split, val_split, jobs, split_seed, split_trees, val_fraction):
+    """The options every calibration command shares, as :class:`orchardgen.calib.run.Scoring`."""
+    from orchardgen.calib.run import Scoring, SplitDraw
 
-
-def _write_json(path, doc) -> None:
-    from orchardgen import atomic
-
-    atomic.write_text(path, json.dumps(doc, indent=1, default=float) + "\n")
-
-
-def _pairs(text: str, what: str):
-    """'0,100;1,99' → ((0, 100), (1, 99))."""
-    try:
-        out = tuple(tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip())
-    except ValueError:
-        raise InputError(f"{what}: must look like '0,100;1,99', got {text!r}") from None
-    if not out or any(len(p) != 2 or not (0 <= p[0] < p[1] <= 100) for p in out):
-        raise InputError(f"{what}: each pair must be LO,HI with 0 <= LO < HI <= 100, got {text!r}")
-    return out
-
-
-def _numbers(text: str, what: str, cast=float, hi=None):
-    """Comma-separated finite numbers >= 0 (and <= ``hi``)."""
-    return number_list(text, what, cast, lo=0, hi=hi)
+    return Scoring(floor=floor, depth_kind=depth_kind, train_split=train_split, val_split=val_split, jobs=jobs,
+                   split=SplitDraw(split_seed, split_trees, val_fraction))
 
 
 def preprocessing_options(f):
@@ -64,103 +41,6 @@ def scoring_options(f):
     f = click.option("--floor", type=FiniteFloat(lo=0, lo_open=True), default=1e-3, show_default=True,
                      help="Metres: a calibrated depth <= 0 or non-finite is scored here, and counted.")(f)
     return f
-
-
-def _spec(mask, space, winsor, erosion, min_gt_std, train_split, floor=1e-3, depth_kind=None):
-    from orchardgen.calib.data import Preprocess
-    from orchardgen.calib.fit import FitSpec
-
-    return FitSpec(mask=mask, space=space, pre=Preprocess(_pairs(winsor, "--winsor")[0], erosion, min_gt_std),
-                   train_split=train_split, floor=floor, depth_kind=depth_kind)
-
-
-# ---------------------------------------------------------------------------------------- files we read
-
-def _read_json(option: str, path):
-    from orchardgen.errors import read_json
-
-    try:
-        return read_json(path, "a JSON file")
-    except InputError as exc:
-        raise InputError(f"{option}: {exc}") from None
-
-
-def _choice(doc: dict, key: str, choices, where: str, required: bool = True):
-    v = doc.get(key)
-    if v is None and not required:
-        return None
-    if not isinstance(v, str) or v not in choices:
-        raise InputError(f"{where}: {key}: must be one of {', '.join(choices)}, got {v!r}")
-    return v
-
-
-def _fit_pair(doc, where: str) -> tuple[float, float]:
-    if not isinstance(doc, dict):
-        raise InputError(f"{where}: must be an object with alpha and beta")
-    return finite(doc.get("alpha"), f"{where}.alpha"), finite(doc.get("beta"), f"{where}.beta")
-
-
-def check_calib(doc, path, granularity: str = "global") -> dict:
-    """A calib.json from ``calibrate fit``, checked before use: known schema, space, kind and mask, finite α and
-    β (every per-shot fit too when they are used), preprocessing in range. One-line errors name the field."""
-    from orchardgen.depth.predictions import KINDS
-
-    where = f"--calib: {path}"
-    if not isinstance(doc, dict):
-        raise InputError(f"{where}: must be a JSON object")
-    if doc.get("schema") != "orchardgen.calib/1":
-        raise InputError(f"{where}: schema: expected 'orchardgen.calib/1', got {doc.get('schema')!r}")
-    _choice(doc, "space", SPACES, where)
-    _choice(doc, "kind", KINDS, where, required=False)
-    _choice(doc, "mask", MASK_NAMES, where)
-    check_config(doc.get("config"), f"{where}: config")
-    _fit_pair(doc.get("global"), f"{where}: global")
-    shots = doc.get("per_shot", {})
-    if not isinstance(shots, dict) or not isinstance(shots.get("shots", {}), dict):
-        raise InputError(f"{where}: per_shot.shots: must be an object")
-    if granularity == "per_shot":
-        for k, v in shots.get("shots", {}).items():
-            _fit_pair(v, f"{where}: per_shot.shots.{k}")
-    return doc
-
-
-def check_config(cfg, where: str) -> dict:
-    """The preprocessing ``{"winsor": [lo, hi], "erosion": r, "min_gt_std": s}`` of a calib.json."""
-    if not isinstance(cfg, dict):
-        raise InputError(f"{where}: must be an object")
-    w = cfg.get("winsor")
-    if not isinstance(w, list) or len(w) != 2:
-        raise InputError(f"{where}.winsor: must be [lo, hi], got {w!r}")
-    lo, hi = finite(w[0], f"{where}.winsor[0]", 0, 100), finite(w[1], f"{where}.winsor[1]", 0, 100)
-    if not lo < hi:
-        raise InputError(f"{where}.winsor: lo must be < hi, got {w!r}")
-    _erosion(cfg.get("erosion"), f"{where}.erosion")
-    finite(cfg.get("min_gt_std"), f"{where}.min_gt_std", lo=0)
-    return cfg
-
-
-def _erosion(v, where: str) -> int:
-    if isinstance(v, float) and v.is_integer():
-        v = int(v)
-    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_EROSION:
-        raise InputError(f"{where}: must be an integer in 0..{MAX_EROSION}, got {v!r}")
-    return v
-
-
-def check_best(doc, path) -> dict:
-    """``best`` of a best.json written by ``calibrate sweep``, checked (space, winsor, erosion, min_gt_std)."""
-    where = f"--best: {path}"
-    b = doc.get("best") if isinstance(doc, dict) else None
-    if not isinstance(b, dict):
-        raise InputError(f"{where}: not a best.json written by calibrate sweep (no 'best' object)")
-    where += ": best"
-    _choice(b, "space", SPACES, where)
-    lo = finite(b.get("winsor_lo"), f"{where}.winsor_lo", 0, 100)
-    hi = finite(b.get("winsor_hi"), f"{where}.winsor_hi", 0, 100)
-    if not lo < hi:
-        raise InputError(f"{where}: winsor_lo must be < winsor_hi, got {lo:g}, {hi:g}")
-    return {"space": b["space"], "winsor_lo": lo, "winsor_hi": hi, "erosion": _erosion(b.get("erosion"), f"{where}.erosion"),
-            "min_gt_std": finite(b.get("min_gt_std"), f"{where}.min_gt_std", lo=0)}
 
 
 # ---------------------------------------------------------------------------------------- predictions
@@ -222,20 +102,24 @@ def calibrate_group() -> None:
 @click.option("--space", type=click.Choice(["depth", "inverse"]), default="depth", show_default=True)
 @preprocessing_options
 @scoring_options
+@click.option("--best", "best_path", help="best.json of a calibrate sweep: fit with its space and preprocessing"
+                                          " (in place of --space, --winsor, --erosion, --min-gt-std).")
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Processes reducing shards.")
 @split_options("calib.json (split_draw)")
 @click.option("--out", required=True, help="calib.json to write.")
-def fit_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, train_split, val_split, jobs,
-            split_seed, split_trees, val_fraction, out) -> None:
-    """Fit global, per-shot and per-tree α, β on train trees; score on validation trees."""
-    from orchardgen.calib.fit import fit
+def fit_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, train_split,
+            val_split, jobs, split_seed, split_trees, val_fraction, out) -> None:
+    """Fit global, per-shot and per-tree α, β on train trees; score on validation trees. --best takes the space
+    and preprocessing of a calibrate sweep's best.json."""
+    from orchardgen.calib.run import FitJob, preprocessing
     from orchardgen.depth import by_part
 
-    doc = fit(data, pred, _spec(mask, space, winsor, erosion, min_gt_std, train_split, floor, depth_kind), jobs,
-              val_split, split_draw=_draw(split_seed, split_trees, val_fraction))
-    _write_json(out, doc)
+    cal = FitJob(data, pred, out, mask, space, preprocessing(winsor, erosion, min_gt_std), best_path,
+                 _scoring(floor, depth_kind, train_split, val_split, jobs, split_seed, split_trees,
+                          val_fraction)).run()
+    doc = cal.to_json()
     g = doc["global"]
     fr = doc["frames"]
     click.echo(f"global: alpha {g['alpha']:.6g} beta {g['beta']:.6g} (n {g['n']:.0f}); train RMSE {_rm(g, 'train')},"
@@ -277,10 +161,9 @@ def _invalid(d: dict, prefix: str, floor: float) -> str:
                                             " prediction set (a warning instead of an error).")
 def apply_cmd(data, calib_path, pred, name, granularity, force) -> None:
     """Write a calibrated copy of a prediction set (its provenance checked first)."""
-    from orchardgen.calib.fit import apply
+    from orchardgen.calib.run import ApplyJob
 
-    calib = check_calib(_read_json("--calib", calib_path), calib_path, granularity)
-    doc = apply(data, calib, pred, name, granularity, force=force, where=f"--calib: {calib_path}")
+    doc = ApplyJob(data, calib_path, pred, name, granularity, force).run()
     c = doc["calibration"]
     click.echo(f"wrote prediction set {name} ({doc['frames']} frames, metric); invalid: {c['invalid_pixels']} of"
                f" {c['pixels']} pixels ({100 * c['invalid_fraction']:.3g} %) have no positive calibrated depth"
@@ -304,23 +187,16 @@ def apply_cmd(data, calib_path, pred, name, granularity, force) -> None:
 def sweep_cmd(data, pred, mask, winsors, erosions, stds, spaces, floor, depth_kind, train_split, val_split, jobs,
               split_seed, split_trees, val_fraction, out) -> None:
     """The preprocessing grid (paper §2.3): validation RMSE of every configuration, in one read of the data."""
-    from orchardgen import atomic
-    from orchardgen.calib import sweep as sw
+    from orchardgen.calib import run
 
-    sp = tuple(s.strip() for s in spaces.split(",") if s.strip())
-    if not sp or any(s not in ("depth", "inverse") for s in sp):
-        raise InputError(f"--spaces: must be depth and/or inverse, got {spaces!r}")
-    grid = sw.Grid(winsor=_pairs(winsors, "--winsor"), erosion=_numbers(erosions, "--erosion", int, MAX_EROSION),
-                   min_gt_std=_numbers(stds, "--min-gt-std"), spaces=sp)
-    res = sw.sweep(data, pred, mask, grid, jobs, train_split, val_split, floor, depth_kind,
-                   split_draw=_draw(split_seed, split_trees, val_fraction))
     o = Path(out)
-    atomic.write_text(o / "sweep.csv", sw.to_csv(res["rows"]))
-    _write_json(o / "best.json", res["summary"])
-    text = sw.table2(res["summary"])
-    atomic.write_text(o / "summary.txt", text)
+    job = run.SweepJob(data, pred, out, mask, run.pairs(winsors, "--winsor"),
+                       run.numbers(erosions, "--erosion", int, MAX_EROSION), run.numbers(stds, "--min-gt-std"),
+                       run.spaces(spaces), _scoring(floor, depth_kind, train_split, val_split, jobs, split_seed,
+                                                    split_trees, val_fraction))
+    _, text, n = job.run()
     click.echo(text, nl=False)
-    click.echo(f"wrote {o / 'sweep.csv'} ({len(res['rows'])} configurations), {o / 'best.json'}, {o / 'summary.txt'}")
+    click.echo(f"wrote {o / 'sweep.csv'} ({n} configurations), {o / 'best.json'}, {o / 'summary.txt'}")
 
 
 # ---------------------------------------------------------------------------------------- anchor
@@ -353,31 +229,12 @@ def anchor_group() -> None:
 def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, force, box_depth,
                lambdas, camera_sets, train_split, val_split, jobs, split_seed, split_trees, val_fraction, out) -> None:
     """Base, fix β, fix α, per-shot α and the λ-merged sweep, scored on validation trunk pixels."""
-    from orchardgen import atomic
-    from orchardgen.calib.anchor import anchor_sweep, table3
-    from orchardgen.calib.provenance import check_provenance
+    from orchardgen.calib import run
 
-    if Path(out).suffix.lower() == ".txt":
-        raise InputError(f"--out: {out}: the summary goes beside it as .txt; name the JSON output *.json")
-    spec = _spec(mask or "trunk", space, winsor, erosion, min_gt_std, train_split, floor, depth_kind)
-    if best_path and Path(best_path).exists() and Path(out).exists() and Path(best_path).samefile(out):
-        raise InputError(f"--out: {out} is the --best file it reads; choose another --out")
-    if best_path:
-        best_doc = _read_json("--best", best_path)
-        b = check_best(best_doc, best_path)
-        check_provenance(best_doc, data, pred, force, where=f"--best: {best_path}")
-        if mask is None:
-            mask = _choice(best_doc, "mask", MASK_NAMES, f"--best: {best_path}", required=False) or "trunk"
-        spec = _spec(mask, b["space"], f"{b['winsor_lo']},{b['winsor_hi']}", b["erosion"], b["min_gt_std"],
-                     train_split, floor, depth_kind)
-    lams = _numbers(lambdas, "--lambdas")
-    doc = anchor_sweep(data, pred, spec, box_depth, lams, set(camera_sets) or None, jobs, val_split,
-                       split_draw=_draw(split_seed, split_trees, val_fraction))
-    if best_path:
-        doc["best_from"] = str(best_path)
-    _write_json(out, doc)
-    text = table3(doc)
-    atomic.write_text(Path(out).with_suffix(".txt"), text)
+    _, text = run.AnchorJob(data, pred, out, mask, space, run.preprocessing(winsor, erosion, min_gt_std), best_path,
+                            force, box_depth, run.numbers(lambdas, "--lambdas"), tuple(camera_sets),
+                            _scoring(floor, depth_kind, train_split, val_split, jobs, split_seed, split_trees,
+                                     val_fraction)).run()
     click.echo(text, nl=False)
     click.echo(f"wrote {out}")
 
@@ -404,32 +261,10 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
 def eval_cmd(data, pred, against, mask, depth_range, floor, depth_kind, split, jobs, split_seed, split_trees,
              val_fraction, out, plots, by) -> None:
     """AbsRel, SqRel, RMSE, RMSE log, log10, SiLog, δ1–δ3, R²: pooled, per image, median-scaled."""
-    from orchardgen.calib.evaluate import evaluate, table, write_plots
-    from orchardgen.depth.predictions import set_dir
+    from orchardgen.calib.run import EvalJob
 
-    from orchardgen import ids
-
-    # The default output is named after --split: a split name (a-z 0-9 _) cannot leave the set's folder.
-    if out:
-        path = Path(out)
-    else:
-        stem = f"eval_{ids.check('split', split, '--split')}" + ("" if split_seed is None else f"_s{split_seed}")
-        stem += f"_{mask}"
-        if against:
-            stem += f"_vs_{ids.check('set', against, '--against')}"
-        path = set_dir(data, pred, "--pred") / f"{stem}.json"
-    draw = _draw(split_seed, split_trees, val_fraction)
-    doc, pl = evaluate(data, pred, mask, tuple(depth_range), split, jobs, floor, depth_kind, against, split_draw=draw)
-    click.echo(table(doc), nl=False)
-    if by:
-        from orchardgen.depth import by_part
-
-        from orchardgen.calib.fit import seeded, split_entries
-
-        entries = split_entries(data, (split,), draw)[0][split] if seeded(draw) else None
-        doc["pruning"] = by_part.score(data, pred, split, by, tuple(depth_range), floor, depth_kind, entries)
-        click.echo(by_part.table(doc["pruning"]), nl=False)
-    if plots:
-        doc["plots"] = write_plots(pl, str(path.with_suffix("")))
-    _write_json(path, doc)
-    click.echo(f"wrote {path}" + (f" and {', '.join(doc['plots'])}" if plots else ""))
+    job = EvalJob(data, pred, out, against, mask, tuple(depth_range), split, plots, tuple(by),
+                  _scoring(floor, depth_kind, "train", "val", jobs, split_seed, split_trees, val_fraction))
+    rep, text, path = job.run()
+    click.echo(text, nl=False)
+    click.echo(f"wrote {path}" + (f" and {', '.join(rep.plots)}" if plots else ""))

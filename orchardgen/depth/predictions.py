@@ -1,6 +1,6 @@
 """Predictions of any depth model, stored beside a dataset: ``DATA/predictions/<name>/``.
 
-* ``predictions.json``: schema ``orchardgen.predictions/1``, the ``kind`` (``metric`` depth in metres,
+* ``predictions.json``: schema ``orchardgen.predictions/2``, the ``kind`` (``metric`` depth in metres,
   ``relative`` depth, or ``disparity``), the ``source`` (model, command, import folder), the files, and
   the frames that were missing or extra when the set was made.
 * ``<task_id>.parquet``, one per dataset shard: ``frame_id``, ``width``, ``height``, ``pred`` (raw
@@ -32,7 +32,6 @@ import ctypes.util
 import errno
 import fcntl
 import glob as globlib
-import json
 import logging
 import os
 import re
@@ -50,12 +49,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from orchardgen import atomic, ids
-from orchardgen.errors import InputError, parse_json, read_text
+from orchardgen.documents.predictions import KINDS, PredictionManifest
+from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.predictions")
 
-SCHEMA = "orchardgen.predictions/1"
-KINDS = ("metric", "relative", "disparity")
+SCHEMA = PredictionManifest.SCHEMA
 ARROW_SCHEMA = pa.schema([("frame_id", pa.string()), ("width", pa.int32()), ("height", pa.int32()),
                           ("pred", pa.binary())])
 #: Folder under DATA/predictions/ where sets are built before they are swapped in (``~`` is never in a name).
@@ -249,12 +248,15 @@ class Writer:
     def finish(self, missing: list[str], extra: list[str], extra_info: dict | None = None) -> dict:
         if not self._cleanup.alive:
             raise RuntimeError("prediction set writer already finished or aborted")
-        doc = {"schema": SCHEMA, "name": self.name, "kind": self.kind, "source": self.source,
-               "resize_rule": "bilinear, pixel-centre aligned (OpenCV INTER_LINEAR) to the ground-truth size;"
-                              " non-finite where the footprint touches a non-finite input",
-               "frames": sum(f["rows"] for f in self.files), "files": self.files,
-               "missing": missing, "extra": extra, **(extra_info or {}), "generation": self.generation}
-        atomic.write_text(self.tmp / "predictions.json", json.dumps(doc, indent=1) + "\n")
+        man = PredictionManifest.of(
+            {"name": self.name, "kind": self.kind, "source": self.source,
+             "resize_rule": "bilinear, pixel-centre aligned (OpenCV INTER_LINEAR) to the ground-truth size;"
+                            " non-finite where the footprint touches a non-finite input",
+             "frames": sum(f["rows"] for f in self.files), "files": self.files,
+             "missing": missing, "extra": extra, **(extra_info or {}), "generation": self.generation},
+            f"prediction set {self.name}")
+        man.write(self.tmp / "predictions.json")
+        doc = man.to_json()
         _swap_in(self.tmp, self.dir)
         self._cleanup.detach()
         return doc
@@ -266,39 +268,8 @@ def _umask() -> int:
     return mask
 
 
-def _count(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
-
-
-def _read_manifest(p: Path, name: str) -> dict:
-    doc = parse_json(read_text(p, "a prediction-set manifest"), p)
-    if not isinstance(doc, dict):
-        raise InputError(f"{p}: must be a JSON object")
-    if doc.get("schema") != SCHEMA:
-        raise InputError(f"{p}: schema: expected {SCHEMA!r}, got {doc.get('schema')!r}")
-    if doc.get("kind") not in KINDS:
-        raise InputError(f"{p}: kind: must be one of {', '.join(KINDS)}, got {doc.get('kind')!r}")
-    files = doc.get("files")
-    if not isinstance(files, list):
-        raise InputError(f"{p}: files: must be an array")
-    seen = set()
-    for i, f in enumerate(files):
-        if not isinstance(f, dict):
-            raise InputError(f"{p}: files[{i}]: must be an object")
-        tid = ids.check("task", f.get("task_id"), f"{p}: files[{i}].task_id")
-        if f.get("path") != f"{tid}.parquet":
-            raise InputError(f"{p}: files[{i}].path: must be {tid + '.parquet'!r}, got {f.get('path')!r}")
-        if tid in seen:
-            raise InputError(f"{p}: files[{i}].task_id: {tid!r} comes twice")
-        seen.add(tid)
-        if not _count(f.get("rows")):
-            raise InputError(f"{p}: files[{i}].rows: must be a non-negative integer, got {f.get('rows')!r}")
-    if not _count(doc.get("frames")):
-        raise InputError(f"{p}: frames: must be a non-negative integer, got {doc.get('frames')!r}")
-    gen = doc.get("generation")
-    if gen is not None and not isinstance(gen, str):
-        raise InputError(f"{p}: generation: must be a string")
-    return doc
+def _read_manifest(p: Path, name: str) -> PredictionManifest:
+    return PredictionManifest.read(p)
 
 
 class PredictionSet:
@@ -316,11 +287,12 @@ class PredictionSet:
             have = sorted(q.name for q in (Path(data_dir) / "predictions").glob("*") if (q / "predictions.json").is_file())
             raise InputError(f"--pred: no prediction set {name!r} in {data_dir}"
                              f" (have: {', '.join(have) or 'none'})") from None
-        self.manifest = _read_manifest(p, name)
+        self.document = _read_manifest(p, name)
+        self.manifest = self.document.to_json()  # the same, as plain JSON
         self.name = name
-        self.kind = self.manifest["kind"]
-        self.generation = self.manifest.get("generation")
-        self._files = {f["task_id"]: ids.join(self.dir, "task", f["task_id"], ".parquet") for f in self.manifest["files"]}
+        self.kind = self.document.kind
+        self.generation = self.document.generation
+        self._files = {f.task_id: ids.join(self.dir, "task", f.task_id, ".parquet") for f in self.document.files}
 
     def _open(self, task_id: str):
         p = self._files.get(task_id)
@@ -388,7 +360,7 @@ def list_sets(data_dir) -> list[tuple[str, dict]]:
     out = []
     for q in sorted(root.iterdir()) if root.is_dir() else []:
         if ids.valid("set", q.name) and (q / "predictions.json").is_file():
-            out.append((q.name, _read_manifest(q / "predictions.json", q.name)))
+            out.append((q.name, _read_manifest(q / "predictions.json", q.name).to_json()))
     return out
 
 

@@ -7,9 +7,7 @@ override it. A run's ``config.json`` is this dataclass as a dict. No torch here 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 from orchardgen.config import Table, check_schema, fill, opt
 from orchardgen.errors import InputError
@@ -64,27 +62,19 @@ class RefineConfig:
     val_split: str = opt("val")
     calib: str | None = opt(None, toml=False, doc="calib.json (calibrate fit) applied to the input depth (--calib)")
 
-    def calib_doc(self) -> dict | None:
-        """The calib.json document (``--calib``), or None."""
+    def calib_doc(self):
+        """The calibration (``--calib``, :class:`orchardgen.documents.calibration.Calibration`, read and checked),
+        or None."""
         if not self.calib:
             return None
-        try:
-            c = json.loads(Path(self.calib).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-            raise InputError(f"--calib: {self.calib}: not a calib.json written by calibrate fit") from None
-        if not isinstance(c, dict):
-            raise InputError(f"--calib: {self.calib}: not a calib.json written by calibrate fit")
-        return c
+        from orchardgen.documents.calibration import Calibration
+
+        return Calibration.read(self.calib, "--calib")
 
     def calibration(self) -> dict | None:
+        """What the refiner applies to its input depth (:meth:`Calibration.refiner_input`), or None."""
         c = self.calib_doc()
-        if c is None:
-            return None
-        try:
-            return {"alpha": c["global"]["alpha"], "beta": c["global"]["beta"], "space": c["space"],
-                    "kind": c.get("kind", "metric")}
-        except (KeyError, TypeError):
-            raise InputError(f"--calib: {self.calib}: not a calib.json written by calibrate fit") from None
+        return None if c is None else c.refiner_input()
 
     def _size_problem(self) -> str | None:
         mult = 2 ** self.levels
