@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from orchardgen.errors import InputError
-from tests.conftest import ROOT, TINY, run_process
+from tests.conftest import ROOT, TINY, calibration_json, run_process
 
 
 def one_line_error(res, *needles):
@@ -32,9 +32,8 @@ def files(tmp_path_factory):
     (d / "afile").write_text("x")
     (d / "deep.json").write_text("[" * 10000 + "]" * 10000)
     (d / "empty.pth").write_bytes(b"")
-    calib = {"schema": "orchardgen.calib/1", "kind": "metric", "space": "depth", "mask": "trunk",
-             "config": {"winsor": [0, 100], "erosion": 0, "min_gt_std": 0.0}, "global": {"alpha": 2.0, "beta": 0.5}}
-    for name, edit in (("nan_alpha", {"global": {"alpha": float("nan"), "beta": 0.0}}), ("space", {"space": "log"}),
+    calib = calibration_json()
+    for name, edit in (("nan_alpha", {"global": {**calib["global"], "alpha": float("nan")}}), ("space", {"space": "log"}),
                        ("kind", {"kind": "metres"}), ("winsor", {"config": {"winsor": [0, float("inf")],
                                                                               "erosion": 0, "min_gt_std": 0}})):
         (d / f"{name}.json").write_text(json.dumps({**calib, **edit}))

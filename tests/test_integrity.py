@@ -17,7 +17,7 @@ import pytest
 
 from orchardgen import ids
 from orchardgen.errors import InputError
-from tests.conftest import DATA, ROOT, run_process
+from tests.conftest import DATA, ROOT, calibration_json, run_process
 
 RECIPE = DATA / "tiny_dataset.toml"
 
@@ -259,9 +259,7 @@ def test_failed_import_keeps_the_old_set(data, tmp_path):
 @pytest.mark.blender
 def test_calibrate_apply_in_place_rewrites_whole(data, tmp_path):
     _write(data, "c", 1.5).finish([], [])
-    calib = {"schema": "orchardgen.calib/1", "kind": "metric", "space": "depth", "mask": "trunk",
-             "config": {"winsor": [0, 100], "erosion": 0, "min_gt_std": 0.0}, "global": {"alpha": 2.0, "beta": 0.5},
-             "per_shot": {"shots": {}}}
+    calib = calibration_json(alpha=2.0, beta=0.5, pred="c")
     (tmp_path / "calib.json").write_text(json.dumps(calib))
     res = run_process("calibrate", "apply", data, "--calib", tmp_path / "calib.json", "--pred", "c", "--name", "c")
     assert res.returncode == 0, res.stderr

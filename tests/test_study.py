@@ -254,7 +254,6 @@ def test_recipe_errors(tmp_path):
 
 def test_refine_sources(tmp_path):
     """The refiners' depth sources: raw maps, the calibrated set, or a fine-tuned model's maps (Tables 7–8)."""
-    from orchardgen.commands.study import accepts
     from orchardgen.study import recipe as recipes
     from orchardgen.study.steps import plan
 
@@ -279,26 +278,26 @@ def test_refine_sources(tmp_path):
         recipes.load(p)
     p.write_text(head.replace('[finetune]\n', '[finetune]\npredict = "none"\n')
                  + '[refine]\nsources = ["raw", "calibrated", "ft:anchor"]\n')
-    steps = {s.id: s for s in plan(recipes.load(p), tmp_path / "out", accepts=accepts)}
+    steps = {s.id: s for s in plan(recipes.load(p), tmp_path / "out")}
     # the variant the refiners start from predicts every frame even where the others predict none
     pred = steps["ft_predict:SPUR:mode_anchor:s0"]
-    assert "--split" not in pred.argv
+    assert pred.job.split is None and pred.job.run_dir == str(tmp_path / "out" / "finetune" / "SPUR" / "mode_anchor"
+                                                               / "s0")
     for seed in (0, 1):
         raw, cal, ft = (steps[f"refine:SPUR:{c}_cnn_rgbd_p1_fusion:s{seed}"] for c in ("raw", "calibrated", "ft-anchor"))
         assert raw.deps == ["predict:SPUR:m"] and raw.meta["input_set"] == "m"
         assert cal.deps == [f"apply:SPUR:m:s{seed}"] and cal.meta["input_set"] == f"m_cal_s{seed}"
         assert ft.deps == [f"ft_predict:SPUR:mode_anchor:s{seed}"] and ft.meta["input_set"] == f"ft_mode_anchor_s{seed}"
-        assert ft.argv[ft.argv.index("--pred") + 1] == f"ft_mode_anchor_s{seed}"
+        assert ft.job.config.pred == f"ft_mode_anchor_s{seed}" and ft.job.split.split_seed == seed
 
 
 def test_shipped_study_recipes_read():
-    from orchardgen.commands.study import accepts
     from orchardgen.study import recipe as recipes
     from orchardgen.study.steps import plan
 
     for name in ("small", "paper"):
         rec = recipes.load(ROOT / "studies" / f"{name}.toml")
-        steps = plan(rec, "/tmp/orchardgen-study-plan", accepts=accepts)
+        steps = plan(rec, "/tmp/orchardgen-study-plan")
         assert steps[-1].id == "tables" and len({s.id for s in steps}) == len(steps)
 
 
@@ -316,17 +315,17 @@ def test_paper_configs_read():
 def test_refiner_tables_name_the_dino_each_run_used(tmp_path):
     """NOT PRETRAINED follows the DINOv2 a run really used (its config.json), not the recipe's [refine] dino:
     a config file may name real weights, and a CNN or depth-only run uses none."""
-    from types import SimpleNamespace
+    from orchardgen.study.learners import refiner_encoder
 
-    from orchardgen.study.tables import _dino_used
+    def run(name, **cfg):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps(cfg))
+        return d
 
-    def step(name, **cfg):
-        run = tmp_path / name
-        run.mkdir()
-        (run / "config.json").write_text(json.dumps(cfg))
-        return SimpleNamespace(meta={"run": str(run), "model": cfg["model"], "inputs": cfg["inputs"], "dino": "tiny"})
-
-    assert _dino_used(step("a", model="cnn", inputs="rgbd", dino="tiny")) is None
-    assert _dino_used(step("b", model="dino", inputs="depth", dino="tiny")) is None
-    assert _dino_used(step("c", model="dino", inputs="rgbd", dino="/w/dinov2-large")) == "/w/dinov2-large"
-    assert _dino_used(step("d", model="dino", inputs="rgb", dino="tiny")) == "tiny"
+    assert refiner_encoder(run("a", model="cnn", inputs="rgbd", dino="tiny")) is None
+    assert refiner_encoder(run("b", model="dino", inputs="depth", dino="tiny")) is None
+    assert refiner_encoder(run("c", model="dino", inputs="rgbd", dino="/w/dinov2-large")) == "/w/dinov2-large"
+    assert refiner_encoder(run("d", model="dino", inputs="rgb", dino="tiny")) == "tiny"
+    with pytest.raises(InputError, match=r"config.json: model: missing"):
+        refiner_encoder(run("e", modle="dino", inputs="rgb"))

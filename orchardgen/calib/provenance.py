@@ -13,7 +13,8 @@
 :func:`check_provenance` is what ``calibrate apply``, ``anchor sweep --best`` and the refiner's ``--calib``
 call before using such a file: another dataset, another prediction set, or the same set rewritten since,
 is a one-line error; ``force`` turns it into a warning. The documents (:mod:`orchardgen.documents`) require
-the record: a file without one is refused when it is read.
+the record: a file without one is refused when it is read; an empty one (a file written by hand) is used with
+a warning that it could not be checked.
 """
 
 from __future__ import annotations
@@ -75,6 +76,10 @@ def check_provenance(calib_doc, data, pred, force: bool = False, where: str = "-
 
     ps = pred if isinstance(pred, PredictionSet) else PredictionSet(data, pred)
     prov = calib_doc.provenance
+    if not prov:
+        log.warning(f"{where}: records no provenance (an empty record: written by hand): not checked against"
+                    f" dataset {data} and prediction set {ps.name}")
+        return []
     problems = []
     ds_now = dataset_identity(data)
     ds_sha = _field(prov, "dataset", "manifest_sha256", where)

@@ -8,7 +8,6 @@ its ``run()`` checks what it reads, does the work and writes its outputs through
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from orchardgen.documents.evaluation import EvalReport
 from orchardgen.documents.parts import MAX_EROSION, SPACES, Preprocessing
 from orchardgen.documents.sweep import SweepBest
 from orchardgen.errors import InputError
+from orchardgen.splits import SplitDraw
 
 PAPER_WINSOR = ((0.0, 100.0), (1.0, 99.0), (2.0, 98.0), (3.0, 97.0), (5.0, 95.0), (10.0, 90.0))
 
@@ -54,19 +54,6 @@ def spaces(text: str, what: str = "--spaces") -> tuple[str, ...]:
     if not sp or any(s not in SPACES for s in sp):
         raise InputError(f"{what}: must be depth and/or inverse, got {text!r}")
     return sp
-
-
-@dataclass(frozen=True)
-class SplitDraw:
-    """The train/validation trees re-drawn at read time (``--split-seed``, ``--split-trees``, ``--val-fraction``);
-    all None: the dataset's own split."""
-
-    split_seed: int | None = None
-    split_trees: int | None = None
-    val_fraction: float | None = None
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)

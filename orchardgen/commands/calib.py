@@ -18,7 +18,8 @@ MASKS = click.Choice(list(mask_names()))
 
 def _scoring(floor, depth_kind, train_split, val_split, jobs, split_seed, split_trees, val_fraction):
     """The options every calibration command shares, as :class:`orchardgen.calib.run.Scoring`."""
-    from orchardgen.calib.run import Scoring, SplitDraw
+    from orchardgen.calib.run import Scoring
+    from orchardgen.splits import SplitDraw
 
     return Scoring(floor=floor, depth_kind=depth_kind, train_split=train_split, val_split=val_split, jobs=jobs,
                    split=SplitDraw(split_seed, split_trees, val_fraction))

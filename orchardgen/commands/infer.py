@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 
 import click
 
@@ -30,69 +29,6 @@ class BatchSize(click.ParamType):
         if v < 1:
             self.fail(f"must be an integer >= 1 or auto, got {value!r}", param, ctx)
         return v
-
-
-def _load(predictor, weights, run, device, input_size, checkpoint_kind=None, max_depth=None):
-    from orchardgen.depth import predictor as predictors
-    from orchardgen.train import predictors as da2_predictors
-
-    da2_predictors.register()
-    given = [x for x in (predictor, weights, run) if x]
-    if len(given) != 1:
-        raise InputError("give exactly one of --predictor, --weights, --run")
-    if checkpoint_kind not in (None, "auto") or max_depth is not None:
-        from pathlib import Path
-
-        src = Path(given[0])
-        if not (src.is_file() and src.suffix.lower() in (".pth", ".pt")):
-            opt = "--max-depth" if checkpoint_kind in (None, "auto") else "--checkpoint-kind"
-            raise InputError(f"{opt}: only for an official Depth Anything V2 .pth checkpoint, not {given[0]}")
-        from orchardgen.train.da2 import load_predictor
-
-        p = load_predictor(str(src), device=device, checkpoint_kind=checkpoint_kind, max_depth=max_depth)
-    else:
-        p = predictors.load(given[0], device=device)
-    if input_size is not None:
-        if not hasattr(p, "input_size"):
-            raise InputError(f"--input-size: predictor {given[0]!r} has no input size")
-        p.input_size = input_size
-    return p
-
-
-def _source(p, extra: dict) -> dict:
-    info = dict(getattr(p, "info", {}) or {})
-    return {"predictor": p.name, "model": info, "pretrained": info.get("pretrained"), **extra}
-
-
-def _run(data, name, p, split, per_frame, extra: dict, split_draw: dict | None = None) -> dict:
-    from orchardgen import dataset
-    from orchardgen.calib.fit import split_entries
-    from orchardgen.depth.predictions import Writer
-
-    ds = dataset.open(data)
-    if any(v is not None for v in (split_draw or {}).values()):  # a re-drawn split
-        by_split, draw = split_entries(data, (split,) if split else ("train", "val"), split_draw)
-        entries, extra = [e for es in by_split.values() for e in es], {**extra, "split_draw": draw}
-    else:
-        entries = ds.select(split=split)
-    if not entries:
-        raise InputError(f"--split: no shards in split {split!r}")
-    w = Writer(data, name, p.kind, _source(p, extra))
-    t0 = time.perf_counter()
-    n = 0
-    total = sum(e["rows"] for e in entries)
-    for e in entries:
-        def rows(e=e):
-            nonlocal n
-            for f in ds.rows(e, columns=["frame_id", "rgb", *getattr(p, "frame_columns", ())]):
-                if hasattr(p, "use_frame"):  # a camera-aware model reads the frame's lens
-                    p.use_frame(f)
-                yield f["frame_id"], per_frame(f["rgb"])
-                n += 1
-                if n % 10 == 0 or n == total:
-                    log.info(f"{n}/{total} frames, {(time.perf_counter() - t0) / n:.2f} s per frame")
-        w.write_task(e["task_id"], rows())
-    return w.finish([], [], {"seconds_per_frame": (time.perf_counter() - t0) / max(n, 1), "predictor_calls": p.calls})
 
 
 def _stacked(*decorators):
@@ -148,8 +84,10 @@ def tile_cmd(data, predictor, weights, run, name, grids, overlap, batch, match, 
         raise InputError(f"--grids: must be comma-separated integers like 4,8, got {grids!r}") from None
     opt = tiling.TileOptions(grids=g, overlap=overlap, batch=batch, match=match, edge_mask=edge_mask)
     opt.check()
-    p = _load(predictor, weights, run, device, input_size, checkpoint_kind, max_depth)
-    doc = _run(data, name, p, split, lambda rgb: tiling.tiled_predict(rgb, p, opt)["final"],
+    from orchardgen.depth.infer import load, run_frames
+
+    p = load(predictor, weights, run, device, input_size, checkpoint_kind, max_depth)
+    doc = run_frames(data, name, p, split, lambda rgb: tiling.tiled_predict(rgb, p, opt)["final"],
                {"tiling": {"grids": list(g), "overlap": overlap, "batch": batch, "match": match,
                            "edge_mask": edge_mask}},
                {"split_seed": split_seed, "split_trees": split_trees, "val_fraction": val_fraction})
@@ -167,8 +105,10 @@ def tile_cmd(data, predictor, weights, run, name, grids, overlap, batch, match, 
 def predict_cmd(data, predictor, weights, run, name, input_size, checkpoint_kind, max_depth, split, device,
                 split_seed, split_trees, val_fraction) -> None:
     """Whole-frame inference of a depth model into a prediction set (for calibrate and eval)."""
-    p = _load(predictor, weights, run, device, input_size, checkpoint_kind, max_depth)
-    doc = _run(data, name, p, split, lambda rgb: p.predict(rgb[None])[0], {},
-               {"split_seed": split_seed, "split_trees": split_trees, "val_fraction": val_fraction})
-    click.echo(f"wrote prediction set {name}: {doc['frames']} frames ({p.kind}),"
+    from orchardgen.splits import SplitDraw
+    from orchardgen.depth.infer import PredictJob
+
+    doc = PredictJob(data, name, predictor, weights, run, input_size, checkpoint_kind, max_depth, split, device,
+                     SplitDraw(split_seed, split_trees, val_fraction)).run()
+    click.echo(f"wrote prediction set {name}: {doc['frames']} frames ({doc['kind']}),"
                f" {doc['seconds_per_frame']:.2f} s per frame")

@@ -2,41 +2,9 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import click
-
-
-def accepts(command: str, option: str) -> bool:
-    """Whether ``orchardgen <command>`` has the parameter ``option`` (e.g. ``split_seed``)."""
-    from orchardgen.cli import cli
-
-    cmd = cli
-    for word in command.split():
-        cmd = cmd.commands.get(word) if hasattr(cmd, "commands") else None
-        if cmd is None:
-            return False
-    return any(p.name == option for p in cmd.params)
-
-
-def invoke(argv: list[str], fresh: bool) -> int:
-    """Run ``orchardgen ARGV`` in this process (torch loaded once) or a fresh one; its exit status."""
-    if fresh:
-        return subprocess.call([sys.executable, "-m", "orchardgen.cli", *argv])
-    from orchardgen.cli import cli
-
-    try:
-        cli.main(args=list(argv), prog_name="orchardgen", standalone_mode=False)
-    except click.exceptions.Exit as exc:
-        return int(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
-        return exc.exit_code
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def _seeds(text):
@@ -71,7 +39,7 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, p
     from orchardgen.study.steps import plan
 
     rec = recipes.load(recipe, weights=weights, seeds=_seeds(seeds))
-    steps = plan(rec, out, accepts=accepts)
+    steps = plan(rec, out)
     if dry_run:
         total = 0.0
         for s in steps:
@@ -86,11 +54,11 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, p
         params = {"timeout_min": time_min, "gpus_per_node": gpus}
         if partition:
             params["slurm_partition"] = partition
-        jobs = runner.submit(out, steps, Path(recipe).resolve(), invoke=invoke, accepts=accepts, weights=weights, seeds=_seeds(seeds), params=params)
+        jobs = runner.submit(out, steps, Path(recipe).resolve(), weights=weights, seeds=_seeds(seeds), params=params)
         for sid, jid in jobs:
             click.echo(f"{jid}  {sid}")
         click.echo(f"submitted {len(jobs)} jobs; rerun `orchardgen study {recipe} --out {out}` to finish or check")
         return
-    res = runner.run_local(out, steps, rec, invoke=invoke, fresh=fresh_processes)
+    res = runner.run_local(out, steps, rec, fresh=fresh_processes)
     click.echo(f"study {rec.name}: {res['ran']} steps run, {res['verified']} verified and skipped; "
                f"tables written to {Path(out) / 'tables'}, report {Path(out) / 'report.html'}")

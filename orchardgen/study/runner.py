@@ -1,8 +1,8 @@
 """Running a study's steps: verified outputs are skipped, everything else runs and is stamped.
 
-A step is *verified* when ``OUT/.stamps/<id>.json`` holds its hash (command, generated files, outputs and
+A step is *verified* when ``OUT/.stamps/<id>.json`` holds its hash (its job's type and settings, outputs and
 its dependencies' hashes) and every output it names exists. The stamp is written atomically after the
-step's command succeeded and its outputs were checked, so a killed study (SIGKILL included) reruns at most
+step's job succeeded and its outputs were checked, so a killed study (SIGKILL included) reruns at most
 the step it was in: that step's partial outputs are removed first (a training or refiner run with a
 ``latest/`` checkpoint is resumed instead, bit for bit).
 """
@@ -36,21 +36,47 @@ def verified(out, step: Step) -> bool:
     return st.get("hash") == step.hash and all(Path(o).exists() for o in step.outputs)
 
 
-def expand(argv: list[str]) -> list[str]:
-    """Replace ``@best=FILE`` by the sweep's preprocessing and space."""
-    out = []
-    for a in argv:
-        if a.startswith("@best="):
-            path = a[len("@best="):]
-            try:
-                b = json.loads(Path(path).read_text())["best"]
-            except (OSError, ValueError, KeyError) as exc:
-                raise InputError(f"{path}: not a calibrate sweep best.json ({exc})") from None
-            out += ["--winsor", f"{b['winsor_lo']:g},{b['winsor_hi']:g}", "--erosion", str(int(b["erosion"])),
-                    "--min-gt-std", repr(float(b["min_gt_std"])), "--space", b["space"]]
-        else:
-            out.append(a)
-    return out
+def _run_job(job, resume: bool):
+    return job.run(resume=True) if resume else job.run()
+
+
+def _fresh_child(job, resume: bool, level: int) -> None:
+    """A fresh process's body: the job, logging at the parent's level, with the CLI's one-line errors."""
+    import sys
+
+    root = logging.getLogger("orchardgen")
+    root.setLevel(level)
+    root.addHandler(logging.StreamHandler(sys.stderr))
+    root.propagate = False
+    try:
+        _run_job(job, resume)
+    except InputError as exc:
+        print(f"orchardgen: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def _close_workers() -> None:
+    """The worker processes a calibration step kept for its passes end with the step."""
+    import sys
+
+    calib_fit = sys.modules.get("orchardgen.calib.fit")
+    if calib_fit is not None:
+        calib_fit.close_workers()
+
+
+def call(step: Step, resume: bool, fresh: bool) -> None:
+    """Run the step's job here, or in a fresh (spawned) process."""
+    if not fresh:
+        _run_job(step.job, resume)
+        return
+    import multiprocessing as mp
+
+    p = mp.get_context("spawn").Process(target=_fresh_child,
+                                        args=(step.job, resume, logging.getLogger("orchardgen").getEffectiveLevel()))
+    p.start()
+    p.join()
+    if p.exitcode != 0:
+        raise SystemExit(p.exitcode if p.exitcode and p.exitcode > 0 else 1)
 
 
 def _clean(step: Step) -> bool:
@@ -97,9 +123,8 @@ def _stage(step: Step) -> None:
     os.replace(tmp, link)
 
 
-def run_step(out, step: Step, *, invoke, recipe=None, steps=None, fresh: bool = False) -> None:
-    """Run one step (its outputs cleaned or resumed first) and stamp it. ``invoke(argv, fresh)`` runs an
-    orchardgen command line (in this process, or a fresh one) and returns its exit status."""
+def run_step(out, step: Step, *, recipe=None, steps=None, fresh: bool = False) -> None:
+    """Run one step (its outputs cleaned or resumed first) and stamp it."""
     t0 = time.time()
     if step.kind == "stage":
         _stage(step)
@@ -109,50 +134,53 @@ def run_step(out, step: Step, *, invoke, recipe=None, steps=None, fresh: bool = 
         write_all(out, recipe, steps)
     else:
         resume = _clean(step)
-        for path, text in step.files.items():
-            atomic.write_text(path, text)
-        argv = expand(step.argv) + (["--resume"] if resume else [])
-        log.info("study: %s: %s", step.id, "orchardgen " + " ".join(argv))
-        rc = invoke(argv, fresh or step.fresh)
-        if rc != 0:
-            raise InputError(f"study step {step.id} failed (exit {rc}): orchardgen {' '.join(argv)}")
+        log.info("study: %s: %s%s", step.id, step.describe(), " (resumed)" if resume else "")
+        try:
+            call(step, resume, fresh or step.fresh)
+        except InputError as exc:
+            raise InputError(f"study step {step.id}: {exc}") from None
+        except SystemExit as exc:
+            if exc.code not in (0, None):
+                raise InputError(f"study step {step.id} stopped (exit {exc.code}): {step.describe()}"
+                                 + (" (rerun the study to resume it)" if exc.code == 75 else "")) from None
+        finally:
+            _close_workers()
     missing = [o for o in step.outputs if not Path(o).exists()]
     if missing:
         raise InputError(f"study step {step.id}: finished without writing {missing[0]}")
-    body = {"id": step.id, "hash": step.hash, "argv": step.argv, "outputs": step.outputs,
+    body = {"id": step.id, "hash": step.hash, "job": step.describe(), "outputs": step.outputs,
             "seconds": round(time.time() - t0, 3)}
     atomic.write_text(stamp_path(out, step), json.dumps(body, indent=1) + "\n")
 
 
-def run_local(out, steps: list[Step], recipe, *, invoke, fresh: bool = False) -> dict:
+def run_local(out, steps: list[Step], recipe, *, fresh: bool = False) -> dict:
     done, ran = 0, 0
     for s in steps:
         if s.kind == "tables":  # cheap and deterministic: always written from the verified runs
-            run_step(out, s, invoke=invoke, recipe=recipe, steps=steps, fresh=fresh)
+            run_step(out, s, recipe=recipe, steps=steps, fresh=fresh)
             continue
         if verified(out, s):
             done += 1
             log.info("study: %s: verified, skipped", s.id)
             continue
-        run_step(out, s, invoke=invoke, recipe=recipe, steps=steps, fresh=fresh)
+        run_step(out, s, recipe=recipe, steps=steps, fresh=fresh)
         ran += 1
     return {"verified": done, "ran": ran}
 
 
-def _slurm_job(out: str, recipe_path: str, weights, seeds, step_id: str, invoke, accepts) -> None:
+def _slurm_job(out: str, recipe_path: str, weights, seeds, step_id: str) -> None:
     """What one SLURM job runs: plan again (cheap) and run the named step unless it is verified."""
     from orchardgen.study import recipe as recipes
     from orchardgen.study.steps import plan
 
     rec = recipes.load(recipe_path, weights=weights, seeds=seeds)
-    steps = plan(rec, out, accepts=accepts)
+    steps = plan(rec, out)
     step = next(s for s in steps if s.id == step_id)
     if not verified(out, step):
-        run_step(out, step, invoke=invoke, recipe=rec, steps=steps, fresh=True)
+        run_step(out, step, recipe=rec, steps=steps, fresh=True)
 
 
-def submit(out, steps: list[Step], recipe_path, *, invoke, accepts, weights=None, seeds=None, executor=None,
-           params=None) -> list:
+def submit(out, steps: list[Step], recipe_path, *, weights=None, seeds=None, executor=None, params=None) -> list:
     """Send every unverified step to SLURM through submitit, each job depending (afterok) on its
     dependencies' jobs. ``executor`` (a submitit executor) is for tests; default a SLURM AutoExecutor."""
     import submitit
@@ -170,7 +198,7 @@ def submit(out, steps: list[Step], recipe_path, *, invoke, accepts, weights=None
             p.setdefault("slurm_additional_parameters", {}).update(extra)
             p.setdefault("name", "study-" + s.id.replace(":", "-")[:60])
             ex.update_parameters(**p)
-        job = ex.submit(_slurm_job, str(Path(out).resolve()), str(recipe_path), weights, seeds, s.id, invoke, accepts)
+        job = ex.submit(_slurm_job, str(Path(out).resolve()), str(recipe_path), weights, seeds, s.id)
         if not isinstance(ex, submitit.AutoExecutor):
             job.result()  # local/debug executors have no dependencies: wait in order
         jobs[s.id] = job

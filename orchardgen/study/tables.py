@@ -1,8 +1,9 @@
 """The study's tables (Markdown, CSV, JSON: mean ± std over seeds) and its one-page report.
 
-Every number comes from a per-run JSON the steps wrote (``best.json`` of a calibration sweep, the anchor
-JSON, a training run's or refiner's ``summary.json``, ``eval`` JSONs); each table's JSON names those files
-(``sources``). std is the sample standard deviation (n − 1) over seeds; one run gives "—".
+Every number comes from a typed document a step wrote (``best.json`` of a calibration sweep, the anchor
+JSON, ``eval`` reports: :mod:`orchardgen.documents`; a training run's or refiner's ``summary.json``:
+:mod:`orchardgen.study.learners`), as the table specs of :mod:`orchardgen.study.specs` say; each table's JSON
+names those files (``sources``). std is the sample standard deviation (n − 1) over seeds; one run gives "—".
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import math
 from pathlib import Path
 
 from orchardgen import atomic
+from orchardgen.study import learners
 
 NOT_PRETRAINED = "**NOT PRETRAINED**"
 
@@ -68,10 +70,6 @@ def _fmt(c) -> str:
     if isinstance(c, (list, tuple)):
         return ",".join(str(x) for x in c)
     return "" if c is None else str(c)
-
-
-def _read(path):
-    return json.loads(Path(path).read_text())
 
 
 class Table:
@@ -128,253 +126,6 @@ class Table:
 
 def _num(v):
     return "" if v is None else repr(float(v))
-
-
-def _tag(seed):
-    return "manifest" if seed is None else f"s{seed}"
-
-
-def _group(steps, kind):
-    return [s for s in steps if s.kind == kind]
-
-
-def build_tables(out, rec, steps) -> list[Table]:
-    models = {m.name: m for m in rec.models}
-    tabs: list[Table] = []
-    seed_note = ("seeds: " + ", ".join(map(str, rec.seeds)) + " (tree-split seeds where a command takes "
-                 "--split-seed; the others run on the dataset's own split: seed 'manifest')")
-
-    def model_weights(names):
-        ws = [f"{n}: {models[n].source}" for n in names]
-        return "; ".join(ws), any(not models[n].pretrained for n in names)
-
-    # ---- calibration (Table 2)
-    sweeps = _group(steps, "sweep")
-    if sweeps:
-        w, np_ = model_weights(sorted({s.meta["model"] for s in sweeps}))
-        t = Table("calibration", "Calibration by model and stage (validation RMSE over the mask, m)",
-                  [("dataset", "dataset"), ("model", "model"), ("seeds", "seeds"),
-                   ("uncalibrated RMSE/img", "uncal"), ("calibrated RMSE/img", "cal"),
-                   ("best preprocessing RMSE/img", "best"), ("best (pooled)", "best_pooled"),
-                   ("space", "space"), ("val frames", "frames"), ("val pixels", "pixels"),
-                   ("invalid px", "invalid")], paper=["2", "9"], weights=w, not_pretrained=np_,
-                  notes=[seed_note, "RMSE per image then averaged (the headline); pooled in its own column; "
-                         "invalid pixels scored at the 1 mm floor"])
-        keys = sorted({(s.meta["dataset"], s.meta["model"]) for s in sweeps})
-        for d, m in keys:
-            runs = [s for s in sweeps if (s.meta["dataset"], s.meta["model"]) == (d, m)]
-            js = [_read(s.outputs[0]) for s in runs]
-            t.sources += [s.outputs[0] for s in runs]
-            seeds = [_tag(s.meta["seed"]) for s in runs]
-            t.rows.append({"dataset": d, "model": m, "seeds": seeds,
-                           "uncal": stat([j["uncalibrated_val_rmse_per_image"] for j in js], seeds),
-                           "cal": stat([j["calibrated_val_rmse_per_image"] for j in js], seeds),
-                           "best": stat([j["best"]["val_rmse_per_image"] for j in js], seeds),
-                           "best_pooled": stat([j["best"]["val_rmse_pooled"] for j in js], seeds),
-                           "space": sorted({j["best"]["space"] for j in js}),
-                           "frames": sorted({j["val_frames"] for j in js}),
-                           "pixels": sorted({j["best"]["val_pixels"] for j in js}),
-                           "invalid": sum(j["best"]["val_invalid_pixels"] for j in js)})
-        tabs.append(t)
-
-    # ---- calibrated sets by mask (Table 6)
-    evs = [s for s in _group(steps, "eval") if s.meta.get("set", "").endswith(("_cal",)) or "_cal_s" in s.meta.get("set", "")]
-    if evs:
-        w, np_ = model_weights(sorted({s.meta["model"] for s in evs}))
-        t = Table("calibration_eval", "Calibrated models by mask (eval, validation split)",
-                  [("dataset", "dataset"), ("model", "model"), ("mask", "mask"), ("seeds", "seeds"),
-                   ("RMSE/img", "rmse"), ("RMSE pooled", "rmse_pooled"), ("AbsRel/img", "abs_rel"),
-                   ("δ1/img", "delta1"), ("cut-point RMSE", "cut_rmse"), ("cut points", "cut_points"),
-                   ("frames", "frames"), ("pixels", "pixels"), ("invalid", "invalid")],
-                  paper=CALIBRATION_EVAL_PAPER, weights=w, not_pretrained=np_,
-                  notes=[seed_note, "cut-point RMSE: the depth error at the pixel of each visible spur cut point of"
-                         " the seed's validation frames (what a pruning cutter is placed by; — without pruning"
-                         " ground truth)"])
-        for key in sorted({(s.meta["dataset"], s.meta["model"], s.meta["mask"]) for s in evs}):
-            runs = [s for s in evs if (s.meta["dataset"], s.meta["model"], s.meta["mask"]) == key]
-            js = [_read(s.outputs[0]) for s in runs]
-            t.sources += [s.outputs[0] for s in runs]
-            seeds = [_tag(s.meta["seed"]) for s in runs]
-            t.rows.append({"dataset": key[0], "model": key[1], "mask": key[2], "seeds": seeds,
-                           "rmse": stat([j["per_image"]["rmse"] for j in js], seeds),
-                           "rmse_pooled": stat([j["pooled"]["rmse"] for j in js], seeds),
-                           "abs_rel": stat([j["per_image"]["abs_rel"] for j in js], seeds),
-                           "delta1": stat([j["per_image"]["delta1"] for j in js], seeds),
-                           "cut_rmse": stat([_cut(j, "rmse") for j in js], seeds),
-                           "cut_points": sorted({_cut(j, "count") for j in js} - {None}),
-                           "frames": sorted({j["frames"] for j in js}), "pixels": sorted({j["pixels"] for j in js}),
-                           "invalid": sum(j["invalid_pixels"] for j in js)})
-        tabs.append(t)
-
-    # ---- box anchors (Table 3)
-    anchors = _group(steps, "anchor")
-    if anchors:
-        w, np_ = model_weights(sorted({s.meta["model"] for s in anchors}))
-        t = Table("anchors", "Box-anchor strategies (validation RMSE over the mask, m)",
-                  [("dataset", "dataset"), ("model", "model"), ("strategy", "strategy"), ("seeds", "seeds"),
-                   ("RMSE/img", "rmse"), ("RMSE pooled", "rmse_pooled"), ("val pixels", "pixels"),
-                   ("best λ", "best_lambda")], paper=["3", "10"], weights=w, not_pretrained=np_, notes=[seed_note])
-        for d, m in sorted({(s.meta["dataset"], s.meta["model"]) for s in anchors}):
-            runs = [s for s in anchors if (s.meta["dataset"], s.meta["model"]) == (d, m)]
-            js = [_read(s.outputs[0]) for s in runs]
-            t.sources += [s.outputs[0] for s in runs]
-            seeds = [_tag(s.meta["seed"]) for s in runs]
-            for strat in js[0]["strategies"]:
-                got = [j["strategies"].get(strat, {}) for j in js]
-                t.rows.append({"dataset": d, "model": m, "strategy": strat, "seeds": seeds,
-                               "rmse": stat([g.get("val_rmse_per_image") for g in got], seeds),
-                               "rmse_pooled": stat([g.get("val_rmse_pooled") for g in got], seeds),
-                               "pixels": sorted({g.get("val_pixels") for g in got if g}),
-                               "best_lambda": sorted({str(j.get("best_lambda")) for j in js})})
-        tabs.append(t)
-
-    # ---- fine-tuning (Tables 6/12 and 4/5/11)
-    trains = _group(steps, "train")
-    evals_ft = {(s.meta["run"], s.meta["mask"]): s for s in _group(steps, "eval") if "run" in s.meta}
-    for group, name, title, paper in (("mode", "box_modes", "Box-loss modes (fine-tuned DA2, validation)",
-                                       ["6", "12"]),
-                                      ("composition", "compositions", "Data compositions (fine-tuned DA2, validation)",
-                                       ["4", "5", "11"])):
-        runs_g = [s for s in trains if s.meta["group"] == group]
-        if not runs_g:
-            continue
-        init = rec.finetune.init
-        t = Table(name, title, [("dataset", "dataset"), ("variant", "variant"), ("box mode", "box_mode"),
-                                ("camera sets", "camera_sets"), ("seeds", "seeds"),
-                                ("val RMSE/img", "rmse"), ("val RMSE pooled", "rmse_pooled"),
-                                ("val AbsRel/img", "abs_rel"), ("best epoch", "best_epoch"),
-                                ("best epochs", "best_epochs"), ("val frames", "frames"), ("val pixels", "pixels"),
-                                ("invalid", "invalid")] +
-                  [(f"{m} RMSE/img (eval)", f"eval_{m}") for m in rec.calibration.eval_masks
-                   if any((s.meta["run"], m) in evals_ft for s in runs_g)],
-                  paper=paper, weights=f"fine-tuned from {'tiny (random DA2)' if init == 'tiny' else init}",
-                  not_pretrained=init == "tiny",
-                  notes=["seeds: tree-split seeds (train --split-seed S): validation on each seed's own trees; "
-                         "best epoch = the epoch selected by validation RMSE (0-based)"])
-        for d, v in sorted({(s.meta["dataset"], s.meta["variant"]) for s in runs_g}):
-            runs = [s for s in runs_g if (s.meta["dataset"], s.meta["variant"]) == (d, v)]
-            js = [_read(s.outputs[0]) for s in runs]
-            t.sources += [s.outputs[0] for s in runs]
-            seeds = [s.meta["seed"] for s in runs]
-            bv = [j["best_val"] for j in js]
-            row = {"dataset": d, "variant": v, "box_mode": runs[0].meta["box_mode"],
-                   "camera_sets": runs[0].meta["camera_sets"] or ["all"], "seeds": seeds,
-                   "rmse": stat([b["val_rmse_per_image"] for b in bv], seeds),
-                   "rmse_pooled": stat([b["val_rmse_pooled"] for b in bv], seeds),
-                   "abs_rel": stat([b["val_abs_rel_per_image"] for b in bv], seeds),
-                   "best_epoch": stat([j["best_epoch"] for j in js], seeds),
-                   "best_epochs": [j["best_epoch"] for j in js],
-                   "frames": sorted({b["val_frames"] for b in bv}), "pixels": sorted({b["val_pixels"] for b in bv}),
-                   "invalid": sum(b["invalid_pixels"] for b in bv)}
-            for m in rec.calibration.eval_masks:
-                es = [evals_ft.get((s.meta["run"], m)) for s in runs]
-                if all(es):
-                    t.sources += [e.outputs[0] for e in es]
-                    row[f"eval_{m}"] = stat([_read(e.outputs[0])["per_image"]["rmse"] for e in es], seeds)
-            t.rows.append(row)
-        tabs.append(t)
-
-    # ---- refiners (Tables 13–15)
-    refs = _group(steps, "refine")
-    if refs:
-        starts = sorted({s.meta["input_set"] for s in refs})
-        base_models = sorted({n for n in models if any(st == n or st.startswith(n + "_cal") for st in starts)})
-        w, np_ = model_weights(base_models) if base_models else ("", False)
-        dinos = sorted({d for d in map(_dino_used, refs) if d})
-        if any(s.meta.get("source", "").startswith("ft:") for s in refs):
-            init = rec.finetune.init
-            w = "; ".join(x for x in (w, f"fine-tuned from {'tiny (random DA2)' if init == 'tiny' else init}") if x)
-            np_ = np_ or init == "tiny"
-        seeded = any("--split-seed" in s.argv for s in refs)
-        notes = [f"input depth: {', '.join(starts)}; refiner seeds: " + (
-                 "tree-split seeds (--split-seed) and initialisation (--seed)" if seeded else
-                 "initialisation and order (--seed) on the dataset's own split"), "RMSE per view then averaged (the headline) and pooled, at the "
-                 "working size against nearest-resized ground truth unless the config says full"]
-        if "tiny" in dinos:
-            notes.append(f"DINOv2: tiny random encoder — {NOT_PRETRAINED}")
-            np_ = True
-        if dinos:
-            w = "; ".join(x for x in (w, "DINOv2: " + ", ".join(dinos)) if x)
-        t = Table("refiners", "Multi-view refiners (validation)",
-                  [("dataset", "dataset"), ("config", "config"), ("model", "model"), ("inputs", "inputs"),
-                   ("depth source", "source"), ("pairs", "pairs"), ("fusion", "fusion"), ("seeds", "seeds"),
-                   ("val RMSE/view", "rmse"),
-                   ("val RMSE pooled", "rmse_pooled"), ("val AbsRel/view", "abs_rel"), ("best epoch", "best_epoch"),
-                   ("val views", "frames"), ("val pixels", "pixels"), ("score at", "score_at")],
-                  paper=["7", "8", "13", "14", "15", "16"], weights=w, not_pretrained=np_,
-                  notes=notes + ["the whole grid; refiner_inputs, calib_fusion, stereo_pairs and best_refiners are"
-                                 " its slices as the paper's tables cut it"])
-        for d, c in sorted({(s.meta["dataset"], s.meta["config"]) for s in refs}):
-            runs = [s for s in refs if (s.meta["dataset"], s.meta["config"]) == (d, c)]
-            js = [_read(s.outputs[0]) for s in runs]
-            t.sources += [s.outputs[0] for s in runs]
-            seeds = [s.meta["seed"] for s in runs]
-            bv = [j["best_val"] for j in js]
-            m0 = runs[0].meta
-            t.rows.append({"dataset": d, "config": c, "model": m0["model"], "inputs": m0["inputs"],
-                           "source": m0.get("source", "calibrated"), "pairs": m0["pairs"], "fusion": "on" if m0["fusion"] else "off", "seeds": seeds,
-                           "rmse": stat([b["val_rmse_per_view"] for b in bv], seeds),
-                           "rmse_pooled": stat([b["val_rmse_pooled"] for b in bv], seeds),
-                           "abs_rel": stat([b["val_abs_rel_per_view"] for b in bv], seeds),
-                           "best_epoch": stat([j["best_epoch"] for j in js], seeds),
-                           "frames": sorted({b["val_frames"] for b in bv}), "pixels": sorted({b["val_pixels"] for b in bv}),
-                           "score_at": sorted({j.get("score_at", "working") for j in js})})
-        tabs.append(t)
-        tabs += refiner_slices(t)
-
-    # ---- RMSE by stage and the best configuration per stage (Table 1)
-    by = {t.name: t for t in tabs}
-    stage_rows = []
-    for d in rec.datasets:
-        def best_of(name, label_key, metric="rmse"):
-            rows = [r for r in (by[name].rows if name in by else []) if r["dataset"] == d and r[metric]["mean"] is not None]
-            if not rows:
-                return None
-            r = min(rows, key=lambda r: r[metric]["mean"])
-            return {"stage": label_key[0], "which": label_key[1](r), "rmse": r[metric]}
-        cands = []
-        if "calibration" in by:
-            rows = [r for r in by["calibration"].rows if r["dataset"] == d]
-            for key, stage in (("uncal", "uncalibrated"), ("cal", "calibrated"), ("best", "best preprocessing")):
-                have = [r for r in rows if r[key]["mean"] is not None]
-                if have:
-                    r0 = min(have, key=lambda r: r[key]["mean"])
-                    cands.append({"stage": stage, "which": r0["model"], "rmse": r0[key]})
-        cands.append(best_of("anchors", ("box anchor", lambda r: f"{r['model']} {r['strategy']}")))
-        cands.append(best_of("box_modes", ("fine-tuned", lambda r: f"box mode {r['variant']}")))
-        cands.append(best_of("compositions", ("fine-tuned (composition)", lambda r: r["variant"])))
-        cands.append(best_of("refiners", ("refined", lambda r: r["config"])))
-        stage_rows += [{"dataset": d, **c} for c in cands if c and c["rmse"]["mean"] is not None]
-    if stage_rows:
-        anyp = any(t.not_pretrained for t in tabs)
-        t = Table("stages", "RMSE by stage (the best of each stage, validation)",
-                  [("dataset", "dataset"), ("stage", "stage"), ("configuration", "which"), ("RMSE", "rmse")],
-                  paper=["1"], weights="; ".join(sorted({x.weights for x in tabs if x.weights})),
-                  not_pretrained=anyp, notes=["stages differ in masks and scoring (calibration/anchors: the "
-                                              "calibration mask; fine-tuning: the training target; refiners: "
-                                              "their target at the working size)", seed_note])
-        t.rows = stage_rows
-        t.sources = sorted({s for x in tabs for s in x.sources})
-        tabs.append(t)
-    return tabs
-
-
-def _cut(eval_doc: dict, key: str):
-    """A key of an eval JSON's cut-point report (None: no pruning ground truth, or none visible)."""
-    c = eval_doc.get("cut_point_depth_error")
-    return None if not c else c.get(key)
-
-
-def _dino_used(step) -> str | None:
-    """The DINOv2 a refiner run used, from its own ``config.json`` (a config file may name one the recipe does
-    not): None for a CNN or a depth-only DINO refiner."""
-    try:
-        c = _read(Path(step.meta["run"]) / "config.json")
-    except (OSError, ValueError):
-        c = {"model": step.meta["model"], "inputs": step.meta["inputs"], "dino": step.meta.get("dino")}
-    if c.get("model") != "dino" or c.get("inputs") == "depth":
-        return None
-    return c.get("dino") or "tiny"
 
 
 def _slice(grid: Table, name: str, title: str, paper: list[str], keys: list[tuple[str, str]], rows,
@@ -493,11 +244,10 @@ def _figures(out: Path, tabs, steps) -> dict[str, tuple[Path, bool]]:
     if curves:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
         for s in curves:
-            h = _read(s.outputs[0]).get("history", [])
+            res = (learners.finetune_result if s.kind == "train" else learners.refiner_result)(s.meta["run"])
             lab = f"{s.meta.get('variant') or s.meta.get('config')} s{s.meta['seed']}"
             ax = axes[0] if s.kind == "train" else axes[1]
-            key = "val_rmse_per_image" if s.kind == "train" else "val_rmse_per_view"
-            ax.plot([e["epoch"] for e in h], [e.get(key) for e in h], "o-", label=lab)
+            ax.plot([e for e, _ in res.curve], [v for _, v in res.curve], "o-", label=lab)
         axes[0].set_title("fine-tuning: validation RMSE per epoch")
         axes[1].set_title("refiners: validation RMSE per epoch")
         for ax in axes:
@@ -521,6 +271,8 @@ def _md_to_html(t: Table) -> str:
 
 
 def write_all(out, rec, steps) -> None:
+    from orchardgen.study.specs import build_tables
+
     out = Path(out)
     tabs = build_tables(out, rec, steps)
     tdir = out / "tables"
