@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 from orchardgen.document import Document
-from orchardgen.documents.parts import SPACES, Preprocessing, mask_names, one_of
+from orchardgen.documents.parts import FitSettings, one_of
 
 
 @dataclasses.dataclass
@@ -29,17 +29,10 @@ class Strategy(Document):
 
 
 @dataclasses.dataclass
-class AnchorSweep(Document):
+class AnchorSweep(FitSettings):
     SCHEMA = "orchardgen.anchor/1"
     OPTIONAL = ("best_from",)
 
-    pred: str
-    space: str
-    mask: str
-    config: Preprocessing
-    depth_kind: str
-    floor_m: float
-    averaging: str
     selected_by: str
     box_depth: str
     lambdas: list[float]
@@ -56,6 +49,5 @@ class AnchorSweep(Document):
     best_from: str | None = None  # the sweep's best.json it took its preprocessing from
 
     def validate(self, where: str) -> None:
-        one_of(self.space, SPACES, f"{where}: space")
-        one_of(self.mask, mask_names(), f"{where}: mask")
+        super().validate(where)
         one_of(self.box_depth, ("gt", "geometry"), f"{where}: box_depth")

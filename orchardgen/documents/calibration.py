@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 from orchardgen.document import Document
-from orchardgen.documents.parts import SPACES, Preprocessing, Scores, mask_names, one_of
+from orchardgen.documents.parts import FitSettings, Scores, one_of
 
 
 @dataclasses.dataclass
@@ -39,19 +39,12 @@ class FitFrames(Document):
 
 
 @dataclasses.dataclass
-class Calibration(Document):
+class Calibration(FitSettings):
     SCHEMA = "orchardgen.calib/2"
     OPTIONAL = ("uncalibrated",)
 
     orchardgen_version: str
-    pred: str
     kind: str
-    space: str
-    mask: str
-    config: Preprocessing
-    depth_kind: str
-    floor_m: float
-    averaging: str
     splits: dict[str, str]
     split_draw: dict | None
     frames: FitFrames
@@ -66,9 +59,8 @@ class Calibration(Document):
     def validate(self, where: str) -> None:
         from orchardgen.documents.predictions import KINDS
 
-        one_of(self.space, SPACES, f"{where}: space")
+        super().validate(where)
         one_of(self.kind, KINDS, f"{where}: kind")
-        one_of(self.mask, mask_names(), f"{where}: mask")
 
     def line(self, granularity: str = "global", shot: str | None = None) -> tuple[float, float]:
         """α, β of the global fit, or of ``shot``'s fit (the global one where the shot has none)."""

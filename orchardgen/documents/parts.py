@@ -1,4 +1,5 @@
-"""Parts shared by the calibration documents: the preprocessing, RMSE score blocks, checks of choices."""
+"""Parts shared by the calibration documents: the preprocessing, the fit settings, RMSE score blocks, checks of
+choices."""
 
 from __future__ import annotations
 
@@ -70,3 +71,21 @@ class Scores(Document):
     val_frames: int
     val_invalid_pixels: int
     val_invalid_fraction: float
+
+
+@dataclasses.dataclass
+class FitSettings(Document):
+    """What a fit was made from and how it scores: the prediction set, space, mask, preprocessing, depth kind,
+    floor and the averaging of its RMSEs (the first keys of a calib.json and of an anchor sweep)."""
+
+    pred: str
+    space: str
+    mask: str
+    config: Preprocessing
+    depth_kind: str
+    floor_m: float
+    averaging: str
+
+    def validate(self, where: str) -> None:
+        one_of(self.space, SPACES, f"{where}: space")
+        one_of(self.mask, mask_names(), f"{where}: mask")

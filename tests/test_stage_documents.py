@@ -1,0 +1,127 @@
+"""The stage documents (orchardgen.documents): every reader refuses a renamed, missing or schema-less file with
+one line naming the file and the key — the CLI, the refiners' calibration input and the study's tables."""
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from orchardgen.documents.calibration import Calibration
+from orchardgen.documents.sweep import SweepBest
+from orchardgen.errors import InputError
+from tests.conftest import calibration_json, run_process
+
+
+def _written(tmp_path, **edits):
+    p = tmp_path / "calib.json"
+    Calibration.of({k: v for k, v in calibration_json(**edits).items() if k != "schema"}).write(p)
+    return p
+
+
+def _edit(p, fn):
+    doc = json.loads(p.read_text())
+    fn(doc)
+    p.write_text(json.dumps(doc))
+
+
+def test_a_written_calibration_reads_back(tmp_path):
+    p = _written(tmp_path)
+    doc = Calibration.read(p)
+    assert (doc.global_.alpha, doc.global_.beta) == (2.0, 0.5) and json.loads(p.read_text())["global"]["alpha"] == 2.0
+    assert doc.refiner_input() == {"alpha": 2.0, "beta": 0.5, "space": "depth", "kind": "metric"}
+    assert "uncalibrated" not in json.loads(p.read_text())  # an optional part is absent, not null
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda d: d.update(globl=d.pop("global")), "calib.json: globl: unknown key"),
+    (lambda d: d.pop("global"), "calib.json: global: missing"),
+    (lambda d: d["global"].update(slope=d["global"].pop("alpha")), "calib.json: global.slope: unknown key"),
+    (lambda d: d["per_shot"].pop("shots"), "calib.json: per_shot.shots: missing"),
+    (lambda d: d.pop("schema"), "calib.json: schema: expected 'orchardgen.calib/2', got null"),
+    (lambda d: d.update(schema="orchardgen.calib/1"), "written by an older release"),
+])
+def test_renamed_key_refused_by_every_reader(tmp_path, edit, needle):
+    p = _written(tmp_path)
+    _edit(p, edit)
+    with pytest.raises(InputError) as e:
+        Calibration.read(p)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+    from orchardgen.refine.config import RefineConfig
+
+    with pytest.raises(InputError) as e:  # the refiners' calibration input
+        RefineConfig(pred="x", calib=str(p)).calibration()
+    assert str(e.value).startswith("--calib: ") and needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_cli_refuses_a_renamed_calibration_key(tmp_path):
+    p = _written(tmp_path)
+    _edit(p, lambda d: d.update(globl=d.pop("global")))
+    res = run_process("calibrate", "apply", tmp_path, "--calib", p, "--pred", "a", "--name", "b")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("orchardgen: error: --calib: ") and "globl: unknown key" in lines[0]
+
+
+def _sweep_best(**edits) -> dict:
+    row = {"winsor_lo": 0.0, "winsor_hi": 100.0, "erosion": 0, "min_gt_std": 0.0, "space": "depth", "alpha": 1.0,
+           "beta": 0.0, "fit_pixels": 10, "fit_pixels_left_out": 0, "fit_frames": 1, "val_rmse_per_image": 0.1,
+           "val_rmse_pooled": 0.1, "val_pixels": 10, "val_invalid_pixels": 0, "val_invalid_fraction": 0.0}
+    doc = {"pred": "rel", "kind": "relative", "mask": "trunk", "configurations": 1, "depth_kind": "planar",
+           "floor_m": 1e-3, "selected_by": "val_rmse_per_image", "averaging": "", "frames_with_prediction": 2,
+           "frames_missing_prediction": 0, "train_frames": 1, "val_frames": 1,
+           "uncalibrated_val_rmse_per_image": None, "uncalibrated_val_rmse_pooled": None,
+           "uncalibrated_val_invalid_pixels": 0, "uncalibrated_val_invalid_fraction": 0.0,
+           "calibrated_val_rmse_per_image": float("nan"), "calibrated_val_rmse_pooled": 0.1,
+           "best_preprocessing_val_rmse_per_image": 0.1, "best_preprocessing_val_rmse_pooled": 0.1, "best": row,
+           "split_draw": None, "provenance": {}}
+    return {**doc, **edits}
+
+
+def test_study_tables_refuse_a_renamed_key_instead_of_a_gap(tmp_path):
+    """The study's calibration table reads each sweep's best.json through its document: a renamed key stops
+    the tables with the file and the key named, never an empty cell."""
+    from orchardgen.study.specs import specs
+
+    p = tmp_path / "best.json"
+    SweepBest.of(_sweep_best()).write(p)
+    assert json.loads(p.read_text())["calibrated_val_rmse_per_image"] is None  # NaN written as undefined
+    rec = SimpleNamespace(seeds=[0], models=[SimpleNamespace(name="rel", source="test-relative", pretrained=False)],
+                          calibration=SimpleNamespace(eval_masks=[]), finetune=SimpleNamespace(init="tiny"))
+    step = SimpleNamespace(kind="sweep", id="sweep:T:rel:s0", outputs=[str(p)],
+                           meta={"dataset": "T", "model": "rel", "seed": 0})
+    (spec,) = specs(rec, [step])
+    (row,) = spec.build().rows
+    assert row["best"]["values"] == [0.1] and row["cal"]["values"] == [None]
+    _edit(p, lambda d: d["best"].update(val_rmse=d["best"].pop("val_rmse_per_image")))
+    with pytest.raises(InputError, match=r"best.json: best.val_rmse: unknown key"):
+        spec.build()
+
+
+def test_sweep_best_refused_by_fit_and_anchor(tmp_path):
+    p = tmp_path / "best.json"
+    p.write_text(json.dumps({"best": _sweep_best()["best"]}))  # an older best.json: no schema
+    for args in (("calibrate", "fit", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "c.json"),
+                 ("anchor", "sweep", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "a.json")):
+        res = run_process(*args)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert "--best: " in lines[0] and "schema: expected 'orchardgen.sweep-best/1'" in lines[0]
+    assert not (tmp_path / "c.json").exists() and not (tmp_path / "a.json").exists()
+
+
+def test_prediction_manifest_refuses_unknown_and_missing_keys(tmp_path):
+    from orchardgen.documents.predictions import PredictionManifest
+
+    good = {"name": "p", "kind": "metric", "source": {}, "resize_rule": "", "frames": 1,
+            "files": [{"task_id": "t0", "path": "t0.parquet", "rows": 1}], "missing": [], "extra": [],
+            "generation": "g"}
+    p = tmp_path / "predictions.json"
+    PredictionManifest.of(good).write(p)
+    assert PredictionManifest.read(p).files[0].task_id == "t0"
+    _edit(p, lambda d: d["files"][0].update(path="../t0.parquet"))
+    with pytest.raises(InputError, match=r"predictions.json: files\[0\].path: must be 't0.parquet'"):
+        PredictionManifest.read(p)
+    _edit(p, lambda d: d.update(refine_scores={}))
+    with pytest.raises(InputError, match=r"refine_scores: unknown key"):
+        PredictionManifest.read(p)
