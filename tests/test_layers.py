@@ -1,8 +1,9 @@
 """The layering, read off the source with ``ast`` (every import statement, function-level ones included,
 and ``importlib.import_module("...")`` with a literal name):
 
-* the core (every module under orchardgen/ outside render/, train/, refine/, selfsup/, commands/ and cli.py)
-  imports neither bpy nor torch, transformers, peft, nor orchardgen.render, .train, .refine, .selfsup or .commands;
+* the core (every module under orchardgen/ outside render/, train/, refine/, selfsup/, commands/, study/ and
+  cli.py) imports neither bpy nor torch, transformers, peft, nor orchardgen.render, .train, .refine, .selfsup,
+  .commands or .study (the study calls every stage, as the commands do);
 * render/ never imports torch (or transformers, peft); the torch stages train/, refine/ and selfsup/ never
   import bpy (or orchardgen.render).
 """
@@ -15,7 +16,7 @@ import pytest
 from tests.conftest import ROOT
 
 PKG = ROOT / "orchardgen"
-UPPER = ("render", "train", "refine", "selfsup", "commands")
+UPPER = ("render", "train", "refine", "selfsup", "commands", "study")
 TORCH = ("torch", "transformers", "peft")
 CORE_BANNED = ("bpy", *TORCH, *(f"orchardgen.{p}" for p in UPPER))
 RULES = {"render": TORCH, **{k: ("bpy", "orchardgen.render") for k in ("train", "refine", "selfsup")}}

@@ -329,3 +329,26 @@ def test_refiner_tables_name_the_dino_each_run_used(tmp_path):
     assert refiner_encoder(run("d", model="dino", inputs="rgb", dino="tiny")) == "tiny"
     with pytest.raises(InputError, match=r"config.json: model: missing"):
         refiner_encoder(run("e", modle="dino", inputs="rgb"))
+
+
+def test_slurm_executor_runs_each_step_as_a_job(ref, tmp_path, cli):
+    """--executor slurm's path (runner.submit): one submitit job per unverified step, each planning again and
+    running its step's job; a debug executor runs them here, in order. Then a rerun verifies everything."""
+    import submitit
+
+    from orchardgen.study import recipe as recipes
+    from orchardgen.study import runner
+    from orchardgen.study.steps import plan
+
+    recipe = _recipe(tmp_path, ref, CHEAP.replace("[[models]]\nname = \"luma\"\npredictor = \"test-luma\"\n", ""),
+                     name="slurm")
+    out = tmp_path / "out"
+    rec = recipes.load(recipe)
+    steps = plan(rec, out)
+    ex = submitit.DebugExecutor(folder=str(tmp_path / "submitit"))
+    jobs = runner.submit(out, steps, recipe, executor=ex)
+    assert [sid for sid, _ in jobs] == [s.id for s in steps]
+    assert all(runner.verified(out, s) for s in steps)
+    assert json.loads((out / "tables" / "index.json").read_text())["tables"]
+    again = cli("study", recipe, "--out", out)
+    assert again.exit_code == 0 and " 0 steps run" in again.output, again.output

@@ -85,6 +85,9 @@ def tile_cmd(data, predictor, weights, run, name, grids, overlap, batch, match, 
     opt = tiling.TileOptions(grids=g, overlap=overlap, batch=batch, match=match, edge_mask=edge_mask)
     opt.check()
     from orchardgen.depth.infer import load, run_frames
+    from orchardgen.train import predictors as da2_predictors
+
+    da2_predictors.register()
 
     p = load(predictor, weights, run, device, input_size, checkpoint_kind, max_depth)
     doc = run_frames(data, name, p, split, lambda rgb: tiling.tiled_predict(rgb, p, opt)["final"],
@@ -107,6 +110,9 @@ def predict_cmd(data, predictor, weights, run, name, input_size, checkpoint_kind
     """Whole-frame inference of a depth model into a prediction set (for calibrate and eval)."""
     from orchardgen.splits import SplitDraw
     from orchardgen.depth.infer import PredictJob
+    from orchardgen.train import predictors as da2_predictors
+
+    da2_predictors.register()
 
     doc = PredictJob(data, name, predictor, weights, run, input_size, checkpoint_kind, max_depth, split, device,
                      SplitDraw(split_seed, split_trees, val_fraction)).run()

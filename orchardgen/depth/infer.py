@@ -1,5 +1,7 @@
 """Whole-frame inference of a depth model into a prediction set: the library side of ``orchardgen predict``
-(and ``tile``'s loading and frame loop), called by the CLI and the study alike."""
+(and ``tile``'s loading and frame loop), called by the CLI and the study alike. Models come from the
+predictor registry (:mod:`orchardgen.depth.predictor`): the caller registers the torch families first
+(``orchardgen.train.predictors.register()``, as the command layer and the study do)."""
 
 from __future__ import annotations
 
@@ -15,9 +17,7 @@ log = logging.getLogger("orchardgen.infer")
 
 def load(predictor, weights, run, device, input_size, checkpoint_kind=None, max_depth=None):
     from orchardgen.depth import predictor as predictors
-    from orchardgen.train import predictors as da2_predictors
 
-    da2_predictors.register()
     given = [x for x in (predictor, weights, run) if x]
     if len(given) != 1:
         raise InputError("give exactly one of --predictor, --weights, --run")
@@ -28,9 +28,7 @@ def load(predictor, weights, run, device, input_size, checkpoint_kind=None, max_
         if not (src.is_file() and src.suffix.lower() in (".pth", ".pt")):
             opt = "--max-depth" if checkpoint_kind in (None, "auto") else "--checkpoint-kind"
             raise InputError(f"{opt}: only for an official Depth Anything V2 .pth checkpoint, not {given[0]}")
-        from orchardgen.train.da2 import load_predictor
-
-        p = load_predictor(str(src), device=device, checkpoint_kind=checkpoint_kind, max_depth=max_depth)
+        p = predictors.load(str(src), device=device, checkpoint_kind=checkpoint_kind, max_depth=max_depth)
     else:
         p = predictors.load(given[0], device=device)
     if input_size is not None:

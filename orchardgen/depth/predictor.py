@@ -105,14 +105,15 @@ def register(label: str, matches: Callable[[str], bool], loader: str) -> None:
         FAMILIES.append(Family(label, matches, loader))
 
 
-def load(name_or_path: str, device: str = "cpu") -> Predictor:
-    """A predictor by built-in name or through the first registered family that matches."""
+def load(name_or_path: str, device: str = "cpu", **options) -> Predictor:
+    """A predictor by built-in name or through the first registered family that matches; ``options`` go to the
+    family's loader (e.g. a DA2 ``.pth``'s ``checkpoint_kind`` and ``max_depth``)."""
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path]()
     for fam in FAMILIES:
         if fam.matches(name_or_path):
             module, func = fam.loader.split(":")
-            return getattr(importlib.import_module(module), func)(name_or_path, device=device)
+            return getattr(importlib.import_module(module), func)(name_or_path, device=device, **options)
     raise InputError(f"--predictor: {name_or_path!r} is neither a built-in predictor"
                      f" ({', '.join([*BUILTIN, *(f.label for f in FAMILIES)])}) nor an existing path")
 

@@ -37,6 +37,9 @@ def verified(out, step: Step) -> bool:
 
 
 def _run_job(job, resume: bool):
+    from orchardgen.train import predictors
+
+    predictors.register()  # the DA2 predictor family (the study predicts with tiny, local or trained models)
     return job.run(resume=True) if resume else job.run()
 
 

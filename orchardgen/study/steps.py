@@ -39,7 +39,7 @@ class Step:
     def describe(self) -> str:
         if self.job is None:
             return f"({self.kind})"
-        args = ", ".join(f"{k}={v!r}" for k, v in _fields(self.job).items() if k in ("data", "pred", "name", "out")
+        args = ", ".join(f"{k}={v!r}" for k, v in _fields(self.job).items() if k in ("recipe", "data", "pred", "name", "out")
                          and v is not None)
         return f"{type(self.job).__name__}({args})"
 
