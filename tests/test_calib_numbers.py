@@ -343,7 +343,10 @@ def test_provenance_is_recorded_and_checked(tmp_path, cli):
     assert prov["dataset"]["manifest_sha256"] == hashlib.sha256((d / "dataset.json").read_bytes()).hexdigest()
     assert prov["pred"]["name"] == "a" and prov["pred"]["generation"] == ps.generation
     assert (prov["mask"], prov["space"], prov["config"]) == ("trunk", "depth", doc["config"])
-    assert provenance.check_provenance(doc, d, "a") == []
+    from orchardgen.documents.calibration import Calibration
+
+    cal = Calibration.read(out)
+    assert provenance.check_provenance(cal, d, "a") == []
     # Another prediction set: an error, or with --force a warning.
     _one_line_error(cli("calibrate", "apply", d, "--calib", out, "--pred", "b", "--name", "b_cal"),
                     "calib.json", "made from prediction set 'a', not 'b'", "--force")
@@ -354,7 +357,7 @@ def test_provenance_is_recorded_and_checked(tmp_path, cli):
     _one_line_error(cli("calibrate", "apply", d, "--calib", out, "--pred", "a", "--name", "a_cal"),
                     "prediction set 'a' was rewritten since")
     with pytest.raises(InputError, match="rewritten since"):
-        provenance.check_provenance(doc, d, "a")
+        provenance.check_provenance(cal, d, "a")
     # Another dataset (a copy whose manifest differs).
     other = tmp_path / "other"
     shutil.copytree(d, other)
@@ -362,13 +365,17 @@ def test_provenance_is_recorded_and_checked(tmp_path, cli):
     man["name"] = "another"
     (other / "dataset.json").write_text(json.dumps(man))
     with pytest.raises(InputError, match="made from dataset 'synthetic'"):
-        provenance.check_provenance(doc, other, "a", where="--calib")
-    assert len(provenance.check_provenance(doc, other, "b", force=True)) == 2
-    # A hand-written calibration has none: used, with a warning that it was not checked.
+        provenance.check_provenance(cal, other, "a", where="--calib")
+    assert len(provenance.check_provenance(cal, other, "b", force=True)) == 2
+    # A hand-written calibration with an empty record: used, with a warning that it was not checked; one
+    # without the record is refused (the document requires it).
     bare = tmp_path / "bare.json"
-    bare.write_text(json.dumps({k: v for k, v in doc.items() if k != "provenance"}))
+    bare.write_text(json.dumps({**doc, "provenance": {}}))
     res = cli("calibrate", "apply", d, "--calib", bare, "--pred", "a", "--name", "a_cal")
     assert res.exit_code == 0 and "records no provenance" in res.stderr
+    bare.write_text(json.dumps({k: v for k, v in doc.items() if k != "provenance"}))
+    _one_line_error(cli("calibrate", "apply", d, "--calib", bare, "--pred", "a", "--name", "a_cal"),
+                    "bare.json", "provenance: missing")
 
 
 def test_anchor_best_uses_the_sweep_mask_and_checks_its_provenance(tmp_path, cli):
