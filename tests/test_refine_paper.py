@@ -311,10 +311,10 @@ def test_paper_dino_run_says_not_pretrained_and_counts_frozen(ref, inputs, tmp_p
 
 @pytest.mark.blender
 def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
-    from tests.conftest import run_process
+    from tests.conftest import calibration_json, run_process
 
     calib = tmp_path / "c.json"
-    calib.write_text(json.dumps({"space": "depth", "global": {"alpha": 0.8, "beta": 0.0}, "kind": "metric"}))
+    calib.write_text(json.dumps(calibration_json(alpha=0.8, beta=0.0, pred=inputs)))
     out = tmp_path / "sw"
     res = run_process("refine", "sweep", "--data", ref, "--pred", inputs, "--out", out, "--models", "cnn,dino",
                       "--arch", "paper", "--lr", "0.002", "--epochs", "1", "--patience", "1", "--size", "112x112",

@@ -306,7 +306,9 @@ def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
 
     cfg, _ = setup
     prov = provenance.record(ref, PredictionSet(ref, PRED), mask="tree", space="depth")
-    calib = {"space": "depth", "kind": "metric", "global": {"alpha": 1.0, "beta": 0.0}}
+    from tests.conftest import calibration_json
+
+    calib = calibration_json(alpha=1.0, beta=0.0, pred=PRED, mask="tree")
     good, other = tmp_path / "good.json", tmp_path / "other.json"
     good.write_text(json.dumps({**calib, "provenance": prov}))
     other.write_text(json.dumps({**calib, "provenance": {**prov, "pred": {**prov["pred"], "name": "another_set"}}}))
