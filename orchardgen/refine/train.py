@@ -231,7 +231,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     """Train; returns the summary (also RUN/summary.json). ``max_steps``: stop after that many optimizer
     steps of this call (with a latest checkpoint). SIGTERM stops the run at the end of the current step after
     saving ``latest/``: the summary says ``stopped = "sigterm"``. ``split_draw``: the trees re-drawn at read
-    time (``split_seed``, ``split_trees``, ``val_fraction``: :func:`orchardgen.calib.fit.split_entries`),
+    time (``split_seed``, ``split_trees``, ``val_fraction``: :func:`orchardgen.dataset.select.split_entries`),
     recorded in ``run_config.json`` and the summary (``split_draw``); a resumed run keeps its draw."""
     from orchardgen.dataset.select import split_entries
 
