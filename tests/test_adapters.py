@@ -148,9 +148,9 @@ def test_lite_fpn_head_at_image_is_000s_order_and_saved_models_keep_it(tmp_path)
             d = m(pixel_values=x).predicted_depth
         assert d.shape == (1, 56, 84) and torch.all((d > 0) & (d < 20))
         run = tmp_path / head_at
-        run.mkdir()
-        save_best(run, m, {"source": "tiny", "pretrained": False}, TrainConfig(head="lite_fpn", lite_fpn_width=16),
-                  0, {"val_rmse_per_image": 1.0})
+        (run / "best").mkdir(parents=True)
+        save_best(run / "best", m, {"source": "tiny", "pretrained": False},
+                  TrainConfig(head="lite_fpn", lite_fpn_width=16, lite_fpn_head_at=head_at), 0, {"val_rmse_per_image": 1.0})
         meta = run / "best" / "orchardgen.json"
         assert json.loads(meta.read_text())["model_info"]["lite_fpn_head_at"] == head_at
         if head_at == "grid":  # a file from before the option: no key

@@ -152,7 +152,9 @@ def test_stereo_wall_depth_error_and_spread_grow_as_z_squared(tex):
         z, info = stereo.measure(L, R, K, left_pose, K, right_pose, s, presets.frame_rng(0, f"wall{z0}", s.name))
         assert info["focal_px"] == 620.0 and abs(info["baseline_m"] - b) < 1e-9
         ok = np.isfinite(z)
-        assert ok.mean() > 0.5, (z0, ok.mean())
+        # The leftmost min + num disparities columns (≈ 42 % at 672 px: these 640-px frames are matched at the
+        # zed2i's smallest mode) cannot match, as on the real camera; most of the rest must.
+        assert info["matched_at"] == [672, 378] and ok.mean() > 0.45, (z0, ok.mean())
         rel = np.median((z[ok] - gt[ok]) / gt[ok])
         assert abs(rel) <= 0.01, (z0, rel)
         zs.append(gt[ok])

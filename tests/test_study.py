@@ -313,21 +313,23 @@ def test_paper_configs_read():
 
 
 def test_refiner_tables_name_the_dino_each_run_used(tmp_path):
-    """NOT PRETRAINED follows the DINOv2 a run really used (its config.json), not the recipe's [refine] dino:
+    """NOT PRETRAINED follows the DINOv2 a run really used (its run_config.json), not the recipe's [refine] dino:
     a config file may name real weights, and a CNN or depth-only run uses none."""
     from orchardgen.study.learners import refiner_encoder
+
+    from orchardgen.learn.run import RunConfig
 
     def run(name, **cfg):
         d = tmp_path / name
         d.mkdir()
-        (d / "config.json").write_text(json.dumps(cfg))
+        RunConfig("refine", cfg, "data").write(d / "run_config.json")
         return d
 
     assert refiner_encoder(run("a", model="cnn", inputs="rgbd", dino="tiny")) is None
     assert refiner_encoder(run("b", model="dino", inputs="depth", dino="tiny")) is None
     assert refiner_encoder(run("c", model="dino", inputs="rgbd", dino="/w/dinov2-large")) == "/w/dinov2-large"
     assert refiner_encoder(run("d", model="dino", inputs="rgb", dino="tiny")) == "tiny"
-    with pytest.raises(InputError, match=r"config.json: model: missing"):
+    with pytest.raises(InputError, match=r"run_config.json: config: model: missing"):
         refiner_encoder(run("e", modle="dino", inputs="rgb"))
 
 

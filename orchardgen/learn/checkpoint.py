@@ -20,7 +20,9 @@ from pathlib import Path
 
 import torch
 
+from orchardgen import atomic
 from orchardgen.errors import InputError
+
 
 class StopOnSignal:
     """While active, SIGTERM sets :attr:`requested` instead of ending the process (the previous handler
@@ -84,7 +86,7 @@ def save_state(directory: Path, model, opt, state: dict) -> None:
                 scalars[f"{pid}.{k}"] = v
     save_file(tensors, str(directory / "train_state.safetensors"))
     doc = {**state, "optimizer": {"param_groups": osd["param_groups"], "scalars": scalars}}
-    (directory / "train_state.json").write_text(json.dumps(doc, indent=1, default=float))
+    atomic.write_text(directory / "train_state.json", atomic.dumps(doc, directory / "train_state.json", indent=1))
 
 
 def latest_dir(run: Path) -> Path:

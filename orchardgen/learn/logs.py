@@ -86,7 +86,7 @@ class Logs:
             return
         doc = {"epoch": epoch, "step": step, "loss": loss, **scalars,
                "seconds": round(time.perf_counter() - self.t0, 3)}
-        self._steps.write(json.dumps(runs.finite(doc)) + "\n")
+        self._steps.write(atomic.dumps(runs.finite(doc), self.run / runs.STEPS) + "\n")
         self._steps.flush()
         self.tb.add_scalar("train/loss", loss, step)
         for k, v in scalars.items():
@@ -102,7 +102,8 @@ class Logs:
         self.tb.flush()
 
     def _write_epochs(self, history: list[dict]) -> None:
-        atomic.write_text(self.run / runs.EPOCHS, "".join(json.dumps(runs.finite(h)) + "\n" for h in history))
+        atomic.write_text(self.run / runs.EPOCHS, "".join(atomic.dumps(runs.finite(h), self.run / runs.EPOCHS) + "\n"
+                                                          for h in history))
 
     def close(self) -> None:
         if self._steps is not None:

@@ -39,6 +39,10 @@ class TrainConfig:
     lite_fpn_smoothing: str = opt("finest", choices=("finest", "each"), section="model",
                                   doc="lite_fpn: one dw-separable block with norms on the finest level (paper 000)"
                                       " | after each addition, without norms (models saved before the option)")
+    lite_fpn_head_at: str = opt("grid", choices=("grid", "image"), section="model",
+                                doc="lite_fpn: the output head on 4x the patch grid, the depth upsampled after it"
+                                    " | on p1 upsampled to the input size first (paper 000's order; 8x the"
+                                    " decoder's FLOPs)")
     bins: int = opt(128, lo=2, hi=4096, section="model", doc="bins head: number of depth bins")
     bins_spacing: str = opt("uniform", choices=("uniform", "log"), section="model", doc="bins head: bin centres")
     bins_range: tuple[float, float] | None = opt(None, lo=0, section="model",

@@ -197,7 +197,8 @@ def load(directory, width: int, smoothing: str | None = None) -> LiteFPNDepth:
 
 
 heads.register(heads.Head(
-    "lite_fpn", make=heads.wrapping("lite_fpn", lambda m, cfg: LiteFPNDepth(m, cfg.lite_fpn_width, cfg.lite_fpn_smoothing),
+    "lite_fpn", make=heads.wrapping("lite_fpn", lambda m, cfg: LiteFPNDepth(m, cfg.lite_fpn_width, cfg.lite_fpn_smoothing,
+                                                                     cfg.lite_fpn_head_at),
                                     head_info),
     save=save, load=lambda d, info: load(d, int(info.get("lite_fpn_width", 64)), info.get("lite_fpn_smoothing")),
     info=head_info, config_names=("lite_fpn",)))
