@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from orchardgen import atomic
+from orchardgen.learn.run import finite
 from orchardgen.errors import InputError
 
 
@@ -86,7 +87,7 @@ def save_state(directory: Path, model, opt, state: dict) -> None:
                 scalars[f"{pid}.{k}"] = v
     save_file(tensors, str(directory / "train_state.safetensors"))
     doc = {**state, "optimizer": {"param_groups": osd["param_groups"], "scalars": scalars}}
-    atomic.write_text(directory / "train_state.json", atomic.dumps(doc, directory / "train_state.json", indent=1))
+    atomic.write_text(directory / "train_state.json", atomic.dumps(finite(doc), directory / "train_state.json", indent=1))
 
 
 def latest_dir(run: Path) -> Path:
