@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from orchardgen.cluster.options import resource_options
 from orchardgen.errors import InputError
 
 log = logging.getLogger("orchardgen.dataset")
@@ -116,7 +117,9 @@ def _default_task_index(task_index):
                    " start and bpy import of the others; auto: 32 for small tasks (GT-only or short), else 1.")
 def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, gpu_mode, trees_dir,
               tasks_per_process) -> None:
-    """Render this array task's share of the plan into shards; resumes; finalizes when all is done."""
+    """Render this array task's share of the plan into shards; resumes; finalizes when all is done. On SIGTERM
+    (SLURM's warning before a kill, scancel --signal=TERM) it ends the frame it renders and exits with status 75:
+    rerun to resume."""
     from orchardgen.dataset.build import build
 
     idx = _default_task_index(task_index)
@@ -137,6 +140,11 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
     elif r["problems"]:
         click.echo(f"{out}: every task is done but the dataset does not validate ({len(r['problems'])} problem(s));"
                    " dataset.json not written", err=True)
+    if r["stopped"]:
+        from orchardgen.signals import EXIT_RESUMABLE
+
+        click.echo(f"array task {idx}/{num_tasks}: stopped by SIGTERM after a frame; rerun to resume", err=True)
+        raise SystemExit(EXIT_RESUMABLE)
     if r["failed"] or r["failed_before"] or r["problems"]:  # a requeued job must not report success
         raise SystemExit(1)
 
@@ -144,52 +152,109 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
 @group.command("submit")
 @click.argument("recipe")
 @click.option("--out", required=True, help="Dataset directory.")
-@click.option("--executor", type=click.Choice(["slurm", "local"]), default="slurm", show_default=True)
-@click.option("--array-size", type=click.IntRange(min=1), help="Array jobs (default: one per task, at most 1000).")
-@click.option("--partition")
-@click.option("--cpus", type=click.IntRange(min=1), help="CPUs per array job.")
-@click.option("--gpus", type=click.IntRange(min=0), help="GPUs per array job.")
-@click.option("--time", "time_min", type=click.IntRange(min=1), help="Time limit per array job (minutes).")
-@click.option("--mem", "mem_gb", type=click.IntRange(min=1), help="Memory per array job (GB).")
-@click.option("--parallelism", type=click.IntRange(min=1), help="At most this many array jobs at once.")
+@click.option("--executor", type=click.Choice(["slurm", "local"]), default="slurm", show_default=True,
+              help="slurm: a job array and a finalize job through submitit; local: submitit's local executor.")
+@click.option("--array-size", type=click.IntRange(min=1),
+              help="Array tasks: task i runs planned tasks i, i+N, … (default: one per task, within the cluster's"
+                   " MaxArraySize, else 1000). Keep it the same when resubmitting.")
+@resource_options
+@click.option("--parallelism", type=click.IntRange(min=1), help="At most this many array tasks at once.")
 @click.option("--emit-sbatch", type=click.Path(dir_okay=False), help="Write a plain sbatch --array script instead.")
-@click.option("--wait", is_flag=True, help="Wait for the jobs and report their results.")
+@click.option("--wait", is_flag=True, help="Wait for the jobs and report the dataset's state.")
 @click.option("--trees", "trees_dir", type=click.Path(), help=_TREES_HELP)
 @click.option("--tasks-per-process", "tasks_per_process", default="auto", show_default=True, metavar="N|auto",
               help="As for dataset build: tasks one render process of an array job runs in sequence.")
-def submit_cmd(recipe, out, executor, array_size, partition, cpus, gpus, time_min, mem_gb, parallelism, emit_sbatch,
-               wait, trees_dir, tasks_per_process) -> None:
-    """Submit the plan as a job array through submitit (or write an sbatch script)."""
+def submit_cmd(recipe, out, executor, array_size, parallelism, emit_sbatch, wait, trees_dir, tasks_per_process,
+               **kw) -> None:
+    """Submit the plan's open tasks as a job array and a finalize job (afterok) through submitit, or write an
+    sbatch script that does. Resubmitting asks only for the array tasks with tasks still to do (after a
+    failure, a cancel or a time limit); every value is checked before anything is written or submitted."""
+    from orchardgen.cluster import scheduler
+    from orchardgen.cluster.options import pop_resources
     from orchardgen.dataset import submit
-    from orchardgen.dataset.build import prepare
+    from orchardgen.dataset.build import prepare, resolve_tasks_per_process
 
-    from orchardgen.dataset.build import resolve_tasks_per_process
-
-    submit.check_values(recipe, out, partition, emit_sbatch)
+    res, signal_before = pop_resources(kw)
+    submit.check_signal(res, signal_before)
+    submit.check_values(recipe, out, emit_sbatch, trees_dir)
     resolve_tasks_per_process(tasks_per_process, {"render": {}, "tasks": []})  # a bad value: before any write
+    submit.build_argv(recipe, out, 1, trees_dir, tasks_per_process)
+    max_array = None
+    if executor == "slurm" and not emit_sbatch:
+        scheduler.check(res)  # the scheduler's own word on the request, before anything is written
+        max_array = scheduler.max_array_size()
+        if array_size and max_array and array_size > max_array:
+            raise InputError(f"--array-size: the cluster's MaxArraySize is {max_array}: at most {max_array} array"
+                             " tasks (each runs several planned tasks)")
     _, plan = prepare(recipe, out, trees_dir=trees_dir)
-    n = array_size or min(plan["totals"]["tasks"], 1000)
-    kw = dict(partition=partition, cpus=cpus, gpus=gpus, time_min=time_min, mem_gb=mem_gb, parallelism=parallelism,
-              trees_dir=trees_dir, tasks_per_process=tasks_per_process)
+    n = array_size or min(plan["totals"]["tasks"], max_array or 1000)
+    indices = submit.open_indices(out, plan, n)
+    kw = dict(res=res, signal_before=signal_before, parallelism=parallelism, trees_dir=trees_dir,
+              tasks_per_process=tasks_per_process)
     if emit_sbatch:
         (Path(out) / "logs" / "slurm").mkdir(parents=True, exist_ok=True)
-        submit.write_sbatch(emit_sbatch, submit.sbatch_script(recipe, out, array_size=n, **kw))
-        click.echo(f"wrote {emit_sbatch}: sbatch {emit_sbatch}  ({n} array tasks for {plan['totals']['tasks']} tasks)")
+        submit.write_sbatch(emit_sbatch, submit.sbatch_script(recipe, out, num_tasks=n,
+                                                              indices=indices or list(range(n)), **kw))
+        click.echo(f"wrote {emit_sbatch}: sbatch {emit_sbatch}  ({len(indices or range(n))} of {n} array tasks for"
+                   f" {plan['totals']['tasks']} tasks, then a finalize job)")
         return
-    jobs = submit.submit(recipe, out, executor=executor, array_size=n, **kw)
-    click.echo(f"submitted {len(jobs)} array jobs ({executor}): {jobs[0].job_id.split('_')[0]}")
-    if wait:
-        failed = 0
-        for j in jobs:
+    if not indices:
+        from orchardgen.dataset.manifest import finalize
+
+        if not (Path(out) / "dataset.json").is_file():
+            finalize(out)
+        click.echo(f"{out}: every task is done; nothing to submit")
+        return
+    stale = [j["id"] for j in scheduler.jobs_in(out) if j["name"] == submit.FINALIZE_NAME and j["state"] == "PENDING"]
+    scheduler.cancel(stale)  # a finalize job left waiting on an array that failed
+    sub = submit.submit(recipe, out, executor=executor, num_tasks=n, indices=indices, **kw)
+    click.echo(f"submitted array {sub['array']} ({len(indices)} of {n} array tasks: {submit.array_spec(indices)},"
+               f" {executor})" + (f" and finalize job {sub['finalize']} (afterok)" if sub["finalize"] else ""))
+    if not wait:
+        return
+    if executor == "local":
+        for j in sub["jobs"]:
             try:
-                r = j.result()
-                click.echo(f"  {j.job_id}: {r['ran']} rendered, {r['skipped']} skipped, {r['failed']} failed")
-                failed += r["failed"]
-            except Exception as exc:  # the job itself died
-                click.echo(f"  {j.job_id}: failed: {str(exc).splitlines()[-1] if str(exc) else exc!r}", err=True)
-                failed += 1
-        if failed:
-            raise SystemExit(1)
+                j.result()
+            except Exception as exc:  # the job itself failed
+                click.echo(f"  {j.job_id}: failed: {str(exc).strip().splitlines()[-1:] or exc!r}", err=True)
+    else:
+        scheduler.wait_for(out, [sub["array"], sub["finalize"]])
+    _echo_status(out)
+    if not (Path(out) / "dataset.json").is_file():
+        raise SystemExit(1)
+
+
+def _echo_status(data, st=None, jobs=None) -> None:
+    from orchardgen.dataset.build import status
+
+    st = st or status(data)
+    click.echo(f"{st['tasks']} tasks: {len(st['done'])} done, {len(st['failed'])} failed, {len(st['missing'])} missing"
+               + ("; dataset.json written" if (Path(data) / "dataset.json").is_file() else ""))
+    for name in ("failed", "missing"):
+        for tid in st[name]:
+            cause = st["errors"].get(tid) if name == "failed" else None
+            click.echo(f"  {name:8s} {tid}" + (f": {cause}" if cause else ""))
+    if jobs:
+        counts = jobs_summary(jobs)
+        click.echo("scheduler: " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
+        for j in jobs:
+            if j["state"] != "COMPLETED":
+                click.echo(f"  job {j['id']:12s} {j['name']:20s} {j['state']}"
+                           + (f" ({j['reason']})" if j["reason"] not in ("", "None") else ""))
+
+
+def jobs_summary(jobs: list[dict]) -> dict:
+    """Jobs by what their state means: pending, running, failed (failed, timed out, cancelled, …), done."""
+    from orchardgen.cluster import scheduler
+
+    out = {"pending": 0, "running": 0, "failed": 0, "done": 0}
+    for j in jobs:
+        s = j["state"]
+        key = ("pending" if s in ("PENDING", "REQUEUED", "REQUEUE_HOLD", "CONFIGURING") else
+               "running" if s in scheduler.ACTIVE else "done" if s in scheduler.DONE else "failed")
+        out[key] += 1
+    return out
 
 
 @group.command("status")
@@ -197,18 +262,17 @@ def submit_cmd(recipe, out, executor, array_size, partition, cpus, gpus, time_mi
 @click.option("--full", is_flag=True, help="Also check every shard's sha256.")
 @click.option("--json", "as_json", is_flag=True)
 def status_cmd(data, full, as_json) -> None:
-    """Tasks done, failed and missing."""
+    """Tasks done, failed and missing; with SLURM at hand, also the scheduler's view of the dataset's jobs
+    (pending, running, failed, done: squeue, and sacct where the cluster keeps accounting)."""
+    from orchardgen.cluster import scheduler
     from orchardgen.dataset.build import status
 
     st = status(data, full=full)
+    jobs = scheduler.jobs_in(data) if scheduler.available() else []
     if as_json:
-        click.echo(json.dumps(st, indent=1))
+        click.echo(json.dumps({**st, "jobs": jobs, "scheduler": jobs_summary(jobs)}, indent=1))
         return
-    click.echo(f"{st['tasks']} tasks: {len(st['done'])} done, {len(st['failed'])} failed, {len(st['missing'])} missing")
-    for name in ("failed", "missing"):
-        for tid in st[name]:
-            cause = st["errors"].get(tid) if name == "failed" else None
-            click.echo(f"  {name:8s} {tid}" + (f": {cause}" if cause else ""))
+    _echo_status(data, st, jobs)
 
 
 @group.command("finalize")

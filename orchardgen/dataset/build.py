@@ -42,7 +42,8 @@ from orchardgen.dataset import shard as shards
 from orchardgen.errors import InputError
 from orchardgen.scene import job as jobs
 from orchardgen.scene import recipe as scene_recipes
-from orchardgen.scene.run import RenderProcess, list_devices, run_job
+from orchardgen.scene.run import RenderProcess, Stopped, list_devices, run_job
+from orchardgen.signals import StopOnSignal
 from orchardgen.trees import model
 
 log = logging.getLogger("orchardgen.dataset")
@@ -116,9 +117,11 @@ def task_lock(data_dir, task):
 
 
 def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None, device: str | None = None,
-             env: dict | None = None, renderer: RenderProcess | None = None) -> dict:
+             env: dict | None = None, renderer: RenderProcess | None = None, stop=None) -> dict:
     """Render one task and write its shard and sidecar. Returns the sidecar. ``renderer``: a render process
-    that renders several tasks in sequence (its own ``env``); without it the task gets a fresh process."""
+    that renders several tasks in sequence (its own ``env``); without it the task gets a fresh process.
+    ``stop`` (an event): when set, the render ends after its current frame (:class:`Stopped` raised; the
+    frames so far stay in the work folder for the rerun)."""
     data = Path(data_dir)
     scene = scene_recipes.load(plan["scene"]["path"])
     if plans.scene_identity(scene) != plan["scene"]["sha256"]:
@@ -144,7 +147,7 @@ def run_task(data_dir, plan: dict, task: dict, threads: int, on_frame=None, devi
                                            for f in job.frames])
     claim_work(work, task)
     t0 = time.perf_counter()
-    timing = run_job(job, work / ".job.json", on_frame, env=env, renderer=renderer)
+    timing = run_job(job, work / ".job.json", on_frame, env=env, renderer=renderer, stop=stop)
     ids = [f.frame_id for f in job.frames]
     metas = [json.loads(frames.paths(work, fid)["meta"].read_text()) for fid in ids]
     stray = [fid for fid, m in zip(ids, metas) if m.get("config_hash") != task["config_hash"]]
@@ -387,7 +390,8 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
     on_frame, close, bar = _progress(total_frames)
     done_frames = [0]
     started = time.perf_counter()
-    results = {"done": 0, "failed": 0, "busy": 0, "elsewhere": 0}
+    results = {"done": 0, "failed": 0, "busy": 0, "elsewhere": 0, "stopped": 0}
+    stopper = StopOnSignal()
     per_process = resolve_tasks_per_process(tasks_per_process, plan)
     slots: queue.Queue = queue.Queue()  # per local job: its GPU environment and, amortising, its render process
     renderers = []
@@ -398,6 +402,9 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
         slots.put((env, renderer))
 
     def one(t):
+        if stopper.event.is_set():
+            results["stopped"] += 1
+            return
         with task_lock(data, t) as locked:
             if not locked:
                 log.warning(f"task {t['task_id']} is running in another process; skipped")
@@ -410,7 +417,14 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
                 t0 = time.perf_counter()
                 slot = slots.get()
                 try:
-                    run_task(data, plan, t, per_job, on_frame, device=device, env=slot[0], renderer=slot[1])
+                    run_task(data, plan, t, per_job, on_frame, device=device, env=slot[0], renderer=slot[1],
+                             stop=stopper.event)
+                except Stopped:
+                    results["stopped"] += 1
+                    log.warning(f"task {t['task_id']}: stopped by SIGTERM after a frame; a rerun resumes it")
+                    if slot[1] is not None:
+                        slot[1].close()
+                    return
                 finally:
                     slots.put(slot)
                 done_frames[0] += t["frames"]
@@ -427,12 +441,13 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
                 errors[t["task_id"]] = record_failure(data, t, exc)
 
     try:
-        if jobs_n <= 1:
-            for t in todo:
-                one(t)
-        else:
-            with ThreadPoolExecutor(max_workers=jobs_n) as pool:
-                list(pool.map(one, todo))
+        with stopper:
+            if jobs_n <= 1:
+                for t in todo:
+                    one(t)
+            else:
+                with ThreadPoolExecutor(max_workers=jobs_n) as pool:
+                    list(pool.map(one, todo))
     finally:
         close()
         for renderer in renderers:
@@ -440,7 +455,7 @@ def build(recipe_path, data_dir, *, task_index: int = 0, num_tasks: int = 1, job
     st = status(data)
     out = {"selected": len(mine), "skipped": skipped + results["elsewhere"], "ran": results["done"],
            "failed": results["failed"], "failed_before": len(failed_before), "busy": results["busy"],
-           "errors": errors, "problems": [], "all_done": False}
+           "errors": errors, "problems": [], "all_done": False, "stopped": bool(results["stopped"])}
     if not st["missing"] and not st["failed"]:
         try:
             finalize(data)

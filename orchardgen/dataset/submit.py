@@ -1,7 +1,14 @@
-"""Scale-out: submit a plan as a SLURM job array through submitit, or write a plain sbatch script.
+"""Scale-out: a plan as a SLURM job array, through submitit or as a plain sbatch script, and a finalize job.
 
 Array task ``i`` of ``N`` runs ``orchardgen dataset build RECIPE --out DATA --task-index i --num-tasks N``,
-that is the planned tasks i, i+N, i+2N, … so any array size covers any plan.
+that is the planned tasks i, i+N, i+2N, … so any array size covers any plan (and stays within a cluster's
+``MaxArraySize``). A resubmission asks only for the array indices that still have tasks to do.
+
+Both routes run the same thing in each array task (:mod:`orchardgen.cluster.job`: the build in a job step,
+requeued when a SIGTERM stopped it after a frame) and ask for the same resources
+(:class:`orchardgen.cluster.resources.Resources`, with ``--requeue`` and ``--chdir=DATA``, by which
+``dataset status`` finds a dataset's jobs); a finalize job waits for the whole array (``afterok``) and writes
+``dataset.json``. The emitted script submits its own finalize job from its first array task.
 """
 
 from __future__ import annotations
@@ -12,7 +19,11 @@ import sys
 from pathlib import Path
 
 from orchardgen import atomic
+from orchardgen.cluster.resources import Resources
 from orchardgen.errors import InputError
+
+ARRAY_NAME = "orchardgen-dataset"
+FINALIZE_NAME = "orchardgen-finalize"
 
 
 def interpreter() -> str:
@@ -27,15 +38,6 @@ def interpreter() -> str:
     return os.path.abspath(exe)
 
 
-def run_array_task(recipe_path: str, data_dir: str, task_index: int, num_tasks: int, trees_dir: str | None = None,
-                   tasks_per_process: int | str = "auto") -> dict:
-    """What one array job runs (importable, so submitit can pickle a reference to it)."""
-    from orchardgen.dataset.build import build
-
-    return build(recipe_path, data_dir, task_index=task_index, num_tasks=num_tasks, trees_dir=trees_dir,
-                 tasks_per_process=tasks_per_process)
-
-
 def _plain(option: str, value) -> str:
     """A value bound for a job script or a scheduler option: refused outright if it holds a line break or
     another control character (quoting keeps it one word; a line break would still end an #SBATCH line)."""
@@ -44,19 +46,6 @@ def _plain(option: str, value) -> str:
     if bad is not None:
         raise InputError(f"{option}: must not contain control characters such as a line break, got {text!r}")
     return text
-
-
-def check_values(recipe_path, data_dir, partition=None, script=None) -> None:
-    """Refuse control characters in everything that goes into a job script, before anything is written."""
-    _plain("RECIPE", recipe_path)
-    _plain("--out", data_dir)
-    if partition is not None:
-        _directive("--partition", partition)
-    if script is not None:
-        _directive("--out", Path(data_dir).resolve())
-        _plain("--emit-sbatch", script)
-        if Path(script).exists() and Path(recipe_path).exists() and Path(script).samefile(recipe_path):
-            raise InputError(f"--emit-sbatch: {script} is the recipe it reads; choose another file")
 
 
 def _directive(option: str, value) -> str:
@@ -68,81 +57,176 @@ def _directive(option: str, value) -> str:
     return text
 
 
-def submit(recipe_path, data_dir, *, executor: str, array_size: int, partition=None, cpus=None, gpus=None,
-           time_min=None, mem_gb=None, parallelism=None, trees_dir=None, tasks_per_process="auto"):
-    """Submit ``array_size`` array tasks; returns the submitit jobs. ``trees_dir``: the plan's ``--trees``
-    folder, and ``tasks_per_process``, passed to every job."""
-    recipe_path = _plain("RECIPE", recipe_path)
-    data_dir = _plain("--out", data_dir)
-    trees = None if trees_dir is None else _plain("--trees", Path(trees_dir).resolve())
-    ex = make_executor(data_dir, executor=executor, array_size=array_size, partition=partition, cpus=cpus, gpus=gpus,
-                       time_min=time_min, mem_gb=mem_gb, parallelism=parallelism)
-    n = array_size
-    return ex.map_array(run_array_task, [str(recipe_path)] * n, [str(data_dir)] * n, list(range(n)), [n] * n,
-                        [trees] * n, [str(tasks_per_process)] * n)
+def check_values(recipe_path, data_dir, script=None, trees_dir=None) -> None:
+    """Refuse control characters in everything that goes into a job, before anything is written."""
+    _plain("RECIPE", recipe_path)
+    _plain("--out", data_dir)
+    _directive("--out", Path(data_dir).resolve())
+    if trees_dir is not None:
+        _plain("--trees", Path(trees_dir).resolve())
+    if script is not None:
+        _plain("--emit-sbatch", script)
+        if Path(script).exists() and Path(recipe_path).exists() and Path(script).samefile(recipe_path):
+            raise InputError(f"--emit-sbatch: {script} is the recipe it reads; choose another file")
 
 
-def make_executor(data_dir, *, executor: str, array_size: int, partition=None, cpus=None, gpus=None, time_min=None,
-                  mem_gb=None, parallelism=None):
-    """The submitit executor, running this environment's interpreter (:func:`interpreter`)."""
+def check_signal(res: Resources, signal_before: int) -> None:
+    if signal_before < 0:
+        raise InputError(f"--signal-before: must be 0 (no warning) or more seconds, got {signal_before}")
+    if signal_before and res.time_s is not None and signal_before >= res.time_s:
+        raise InputError(f"--signal-before: {signal_before} s is not before the end of --time"
+                         f" ({res.time_s} s): the job would be told to stop as it starts")
+
+
+def array_spec(indices: list[int]) -> str:
+    """``0-3,7,9-10``: sbatch's ``--array`` list for these indices."""
+    out, run = [], []
+    for i in sorted(set(indices)):
+        if run and i == run[-1] + 1:
+            run.append(i)
+            continue
+        if run:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+        run = [i]
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ",".join(out)
+
+
+def open_indices(data_dir, plan: dict, num_tasks: int) -> list[int]:
+    """The array indices (of ``num_tasks``) with a planned task that is not done."""
+    from orchardgen.dataset import plan as plans
+    from orchardgen.dataset import shard as shards
+
+    return [i for i in range(num_tasks)
+            if any(shards.verify_task(data_dir, t, full=False) is not None
+                   for t in plans.select(plan["tasks"], i, num_tasks))]
+
+
+def build_argv(recipe_path, data_dir, num_tasks: int, trees_dir=None, tasks_per_process="auto",
+               task_index: int | None = None) -> list[str]:
+    """``dataset build`` as an array task runs it (absolute paths: a job runs in DATA)."""
+    argv = ["dataset", "build", _plain("RECIPE", Path(recipe_path).resolve()),
+            "--out", _plain("--out", Path(data_dir).resolve()), "--num-tasks", str(int(num_tasks))]
+    if task_index is not None:
+        argv += ["--task-index", str(int(task_index))]
+    if trees_dir is not None:
+        argv += ["--trees", _plain("--trees", Path(trees_dir).resolve())]
+    return argv + ["--tasks-per-process", _plain("--tasks-per-process", tasks_per_process)]
+
+
+def job_options(data_dir, res: Resources, signal_before: int) -> list[str]:
+    """The sbatch options of every job of a dataset, array and finalize alike (not the name, array, output)."""
+    data = _directive("--out", Path(data_dir).resolve())
+    return [f"--chdir={data}", "--requeue", "--open-mode=append", *res.sbatch_options()] + \
+        ([f"--signal=TERM@{int(signal_before)}"] if signal_before else [])
+
+
+def _finalize_command(data_dir) -> str:
+    q = shlex.quote
+    return (f"exec {q(interpreter())} -m orchardgen.cluster.job dataset finalize "
+            f"{q(str(Path(data_dir).resolve()))}")
+
+
+def submit(recipe_path, data_dir, *, executor: str, num_tasks: int, indices: list[int], res: Resources,
+           signal_before: int = 90, parallelism=None, trees_dir=None, tasks_per_process="auto") -> dict:
+    """Submit the array tasks ``indices`` (of ``num_tasks``) and a finalize job through submitit; returns
+    ``{"array": job id, "finalize": job id, "jobs": submitit jobs}``. ``local``: submitit's local executor (no
+    scheduler: the tasks run here, one after another's start, and the last one finalizes)."""
+    ex = make_executor(data_dir, executor=executor, res=res, signal_before=signal_before,
+                       parallelism=parallelism or len(indices))
+    from orchardgen.cluster.job import run_for_submitit
+
+    argvs = [build_argv(recipe_path, data_dir, num_tasks, trees_dir, tasks_per_process, task_index=i) for i in indices]
+    jobs = ex.map_array(run_for_submitit, argvs)
+    array_id = jobs[0].job_id.split("_")[0]
+    finalize = None
+    if executor == "slurm":
+        ex.update_parameters(name=FINALIZE_NAME, slurm_additional_parameters={
+            **_submitit_options(data_dir, res, signal_before), "dependency": f"afterok:{array_id}",
+            "kill-on-invalid-dep": "yes"})
+        finalize = ex.submit(run_for_submitit, ["dataset", "finalize", str(Path(data_dir).resolve())]).job_id
+    return {"array": array_id, "finalize": finalize, "jobs": jobs}
+
+
+def _submitit_options(data_dir, res: Resources, signal_before: int) -> dict:
+    """:func:`job_options` as submitit's ``slurm_additional_parameters``."""
+    extra = {o[2:].split("=", 1)[0]: (o.split("=", 1)[1] if "=" in o else True)
+             for o in job_options(data_dir, res, signal_before)}
+    # submitit always asks for a warning signal (USR2@90 unless told): ours is SIGTERM (the build ends its frame
+    # on it), and with --signal-before 0 the harmless SIGCONT stands in for none.
+    extra.setdefault("signal", "CONT@1")
+    return extra
+
+
+def make_executor(data_dir, *, executor: str, res: Resources | None = None, signal_before: int = 90,
+                  parallelism: int = 1):
+    """The submitit executor, running this environment's interpreter (:func:`interpreter`), asking for ``res``
+    with the options of :func:`job_options`."""
     import submitit
 
-    if partition is not None:
-        partition = _plain("--partition", partition)
-    folder = Path(data_dir) / "logs" / "submitit" / "%j"
+    res = res or Resources()
+    folder = Path(data_dir).resolve() / "logs" / "submitit" / "%j"
     python = shlex.quote(interpreter())
     if executor == "slurm":
         ex = submitit.AutoExecutor(folder=str(folder), cluster="slurm", slurm_python=python)
-        params = {"slurm_array_parallelism": parallelism or array_size}
-        if partition:
-            params["slurm_partition"] = partition
-        if cpus:
-            params["cpus_per_task"] = cpus
-        if gpus:
-            params["gpus_per_node"] = gpus
-        if time_min:
-            params["timeout_min"] = time_min
-        if mem_gb:
-            params["mem_gb"] = mem_gb
-        ex.update_parameters(name="orchardgen-dataset", **params)
+        params = {"slurm_array_parallelism": parallelism,
+                  "slurm_additional_parameters": _submitit_options(data_dir, res, signal_before)}
+        if res.time_s:
+            params["timeout_min"] = res.submitit_parameters()["timeout_min"]
+        ex.update_parameters(name=ARRAY_NAME, **params)
     elif executor == "local":
         ex = submitit.LocalExecutor(folder=str(folder), python=python)
-        ex.update_parameters(timeout_min=time_min or 600)
+        ex.update_parameters(timeout_min=res.submitit_parameters().get("timeout_min", 600))
     else:
         raise InputError(f"--executor: must be slurm or local, got {executor!r}")
     return ex
 
 
-def sbatch_script(recipe_path, data_dir, *, array_size: int, partition=None, cpus=None, gpus=None, time_min=None,
-                  mem_gb=None, parallelism=None, trees_dir=None, tasks_per_process="auto") -> str:
+def sbatch_script(recipe_path, data_dir, *, num_tasks: int, indices: list[int] | None = None,
+                  res: Resources | None = None, signal_before: int = 90, parallelism=None, trees_dir=None,
+                  tasks_per_process="auto") -> str:
     """A plain ``sbatch --array`` script. Every value in it is checked for control characters and
-    shell-quoted; the command is this environment's own interpreter (:func:`interpreter`)."""
+    shell-quoted; the command is this environment's own interpreter (:func:`interpreter`). Its first array
+    task submits the finalize job (``afterok`` on the array); each task runs the build as a job step, so that
+    ``scancel --signal=TERM`` reaches it, and passes a SIGTERM the batch shell gets (``--signal=B:TERM@N``,
+    ``scancel -b``) on to the step."""
     q = shlex.quote
-    exe = q(_plain("python", interpreter()))
-    recipe = q(_plain("RECIPE", Path(recipe_path).resolve()))
-    data = _plain("--out", Path(data_dir).resolve())
+    res = res or Resources()
+    exe = _plain("python", interpreter())
+    data = _directive("--out", Path(data_dir).resolve())
     logs = Path(data) / "logs" / "slurm"
-    trees = "" if trees_dir is None else f" --trees {q(_plain('--trees', Path(trees_dir).resolve()))}"
-    trees += f" --tasks-per-process {q(_plain('--tasks-per-process', tasks_per_process))}"
-    lines = ["#!/bin/bash", "#SBATCH --job-name=orchardgen-dataset",
-             f"#SBATCH --array=0-{int(array_size) - 1}" + (f"%{int(parallelism)}" if parallelism else ""),
+    spec = array_spec(indices if indices is not None else list(range(int(num_tasks))))
+    opts = job_options(data, res, signal_before)
+    lines = ["#!/bin/bash", f"#SBATCH --job-name={ARRAY_NAME}",
+             f"#SBATCH --array={spec}" + (f"%{int(parallelism)}" if parallelism else ""),
              f"#SBATCH --output={q(_directive('--out', logs / '%A_%a.out'))}"]
-    if partition:
-        lines.append(f"#SBATCH --partition={q(_directive('--partition', partition))}")
-    if cpus:
-        lines.append(f"#SBATCH --cpus-per-task={int(cpus)}")
-    if gpus:
-        lines.append(f"#SBATCH --gres=gpu:{int(gpus)}")
-    if time_min:
-        lines.append(f"#SBATCH --time={int(time_min)}")
-    if mem_gb:
-        lines.append(f"#SBATCH --mem={int(mem_gb)}G")
+    lines += [f"#SBATCH {o.split('=', 1)[0]}={q(o.split('=', 1)[1])}" if "=" in o else f"#SBATCH {o}" for o in opts]
+    build = " ".join(q(a) for a in build_argv(recipe_path, data_dir, num_tasks, trees_dir, tasks_per_process))
+    fin_opts = " ".join(q(o) for o in [f"--job-name={FINALIZE_NAME}", "--dependency=afterok:${SLURM_ARRAY_JOB_ID}",
+                                       "--kill-on-invalid-dep=yes", f"--output={logs / 'finalize_%j.out'}", *opts])
+    fin_opts = fin_opts.replace("'--dependency=afterok:${SLURM_ARRAY_JOB_ID}'",
+                                '"--dependency=afterok:${SLURM_ARRAY_JOB_ID}"')
     lines += [
-        "set -euo pipefail",
+        "set -uo pipefail",
         f"mkdir -p {q(str(logs))}",
-        f"# Task $SLURM_ARRAY_TASK_ID of {int(array_size)} runs planned tasks i, i+{int(array_size)}, ...;"
-        " a rerun resumes.",
-        f"exec {exe} -m orchardgen.cli dataset build {recipe} --out {q(data)} --num-tasks {int(array_size)}{trees}",
+        "# The first array task submits the job that writes dataset.json once every array task succeeded.",
+        'if [ -n "${SLURM_ARRAY_JOB_ID:-}" ] && [ "${SLURM_ARRAY_TASK_ID:-}" = "${SLURM_ARRAY_TASK_MIN:-}" ] &&'
+        ' [ "${SLURM_RESTART_COUNT:-0}" = 0 ]; then',
+        f"  sbatch --parsable {fin_opts} --wrap {q(_finalize_command(data))} ||"
+        f" echo 'could not submit the finalize job: run orchardgen dataset finalize {data}' >&2",
+        "fi",
+        f"# Task $SLURM_ARRAY_TASK_ID of {int(num_tasks)} runs planned tasks i, i+{int(num_tasks)}, ...; a rerun"
+        " resumes. On SIGTERM it ends its frame, exits 75 and is requeued.",
+        f"cmd=({q(exe)} -m orchardgen.cluster.job {build})",
+        'if [ -n "${SLURM_JOB_ID:-}" ] && command -v srun >/dev/null; then',
+        '  cmd=(srun --ntasks=1 --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" "${cmd[@]}")',
+        "  trap 'scancel --signal=TERM \"$SLURM_JOB_ID\"' TERM",
+        "fi",
+        '"${cmd[@]}" &',
+        "pid=$!",
+        'while :; do wait "$pid"; rc=$?; kill -0 "$pid" 2>/dev/null || break; done',
+        'exit "$rc"',
         "",
     ]
     return "\n".join(lines)

@@ -27,6 +27,7 @@ import json
 import os
 import queue
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -580,6 +581,9 @@ def serve(lines) -> int:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    # SIGTERM (SLURM's warning before a kill, scancel --signal=TERM) reaches every process of a job: the parent
+    # takes it and ends this worker after the frame it renders (orchardgen.scene.run), so the worker ignores it.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     args = protocol.parse_argv(argv)
     if args is None:
         print(protocol.USAGE, file=sys.stderr)

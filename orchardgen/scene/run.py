@@ -26,6 +26,17 @@ class RenderFailed(RuntimeError):
     """The Blender worker exited with an error."""
 
 
+class Stopped(RuntimeError):
+    """A job stopped on request (``stop`` set) after a frame: the frames rendered so far are complete on disk, so
+    the job resumes from there."""
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """End a worker now (it ignores SIGTERM: its parent stops it between frames)."""
+    proc.kill()
+    proc.wait()
+
+
 def _read_line(line: str, out: dict, on_frame) -> dict | None:
     """Take one stdout line of a worker into ``out``; returns a ``JOB-DONE`` record when the line is one."""
     line = protocol.unmix(line)
@@ -49,15 +60,16 @@ def _read_line(line: str, out: dict, on_frame) -> dict | None:
 
 
 def run_job(job: RenderJob, job_path, on_frame: Callable[[int, int, str, float], None] | None = None,
-            env: dict | None = None, renderer: "RenderProcess | None" = None) -> dict:
+            env: dict | None = None, renderer: "RenderProcess | None" = None, stop: threading.Event | None = None) -> dict:
     """Write the job file, render it in a worker process, and return its timings: a fresh process, or
     ``renderer``'s long-lived one (several jobs in sequence; its own environment).
 
     Returns ``{"scene": {...}, "frames": [{frame_id, render_s, exr_read_s, encode_s, frame_s}, ...],
-    "process_s": wall seconds of the worker process}``.
+    "process_s": wall seconds of the worker process}``. When ``stop`` is set, the worker is ended after the frame
+    it is rendering (its files written) and :class:`Stopped` is raised.
     """
     if renderer is not None:
-        return renderer.run(job, job_path, on_frame)
+        return renderer.run(job, job_path, on_frame, stop)
     atomic.write_text(job_path, job.to_json())
     env = {**os.environ, **(env or {})}
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -68,6 +80,9 @@ def run_job(job: RenderJob, job_path, on_frame: Callable[[int, int, str, float],
     assert proc.stdout is not None
     for line in proc.stdout:
         _read_line(line, out, on_frame)
+        if stop is not None and stop.is_set() and protocol.unmix(line).startswith(protocol.PROGRESS):
+            _end(proc)
+            raise Stopped(f"{job_path}: stopped after frame {len(out['frames'])} on request")
     stderr = proc.stderr.read() if proc.stderr else ""
     rc = proc.wait()
     out["process_s"] = time.perf_counter() - t0
@@ -127,7 +142,8 @@ class RenderProcess:
             self._drain.join(timeout=5)
         return "\n".join(list(self._stderr)[-15:])
 
-    def run(self, job: RenderJob, job_path, on_frame: Callable[[int, int, str, float], None] | None = None) -> dict:
+    def run(self, job: RenderJob, job_path, on_frame: Callable[[int, int, str, float], None] | None = None,
+            stop: threading.Event | None = None) -> dict:
         atomic.write_text(job_path, job.to_json())
         t0 = time.perf_counter()
         started = self.proc is None or self.proc.poll() is not None
@@ -146,6 +162,11 @@ class RenderProcess:
                 if not line:
                     break  # the process ended
                 done = _read_line(line, out, on_frame)
+                if done is None and stop is not None and stop.is_set() and \
+                        protocol.unmix(line).startswith(protocol.PROGRESS):
+                    self.proc = None
+                    _end(proc)
+                    raise Stopped(f"{job_path}: stopped after a frame on request")
         except (BrokenPipeError, OSError):
             done = None
         out["process_s"] = time.perf_counter() - t0

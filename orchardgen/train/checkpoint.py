@@ -17,40 +17,15 @@ import json
 import os
 import shutil
 import signal
-import threading
 from pathlib import Path
 
 import torch
 
 from orchardgen.errors import InputError
 
-EXIT_RESUMABLE = 75
-"""Exit status of a run stopped by SIGTERM after saving ``latest/`` (EX_TEMPFAIL, sysexits.h: try again;
-rerun with ``--resume``)."""
+from orchardgen.signals import EXIT_RESUMABLE, StopOnSignal  # one definition, torch-free
 
-
-class StopOnSignal:
-    """While active, SIGTERM sets :attr:`requested` instead of ending the process (the previous handler
-    comes back on exit). Outside the main thread it does nothing, and nothing is ever requested."""
-
-    def __init__(self, signals=(signal.SIGTERM,)):
-        self.signals = tuple(signals)
-        self.requested: int | None = None
-        self._old: dict = {}
-
-    def _handle(self, signum, frame) -> None:
-        self.requested = signum
-
-    def __enter__(self) -> "StopOnSignal":
-        if threading.current_thread() is threading.main_thread():
-            for s in self.signals:
-                self._old[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-        self._old = {}
+__all__ = ["EXIT_RESUMABLE", "StopOnSignal"]  # and the names defined below
 
 
 def ignore_sigterm_in_worker(_worker_id: int) -> None:

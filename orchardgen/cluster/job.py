@@ -1,0 +1,54 @@
+"""What a SLURM job of orchardgen runs: one orchardgen command line, in a child process, requeued when it stops on
+SIGTERM with status 75 (:data:`orchardgen.signals.EXIT_RESUMABLE`: a render that ended its frame, a training run
+that saved ``latest/``) while its job is still running and within its time limit
+(:func:`orchardgen.cluster.scheduler.requeue_this_job`). The requeued job runs the same command, which resumes.
+
+    python -m orchardgen.cluster.job dataset build RECIPE --out DATA --num-tasks N     # the sbatch scripts
+    orchardgen.cluster.job.run_for_submitit(["train", ...])                            # submitit's jobs
+
+The commands of one job route are the same for both routes, so they requeue and resume the same way."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+from orchardgen.signals import EXIT_RESUMABLE
+
+
+def run(argv: list[str], python: str | None = None) -> int:
+    """Run ``orchardgen ARGV`` in a child process and return its exit status; requeue this job on status 75. A
+    SIGTERM to this process is passed on to the child (SLURM signals every process of a step, so the child may
+    see it twice: it stops once)."""
+    child = subprocess.Popen([python or sys.executable, "-m", "orchardgen.cli", *map(str, argv)])
+
+    def forward(signum, frame):
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+
+    old = signal.signal(signal.SIGTERM, forward)
+    try:
+        rc = child.wait()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if rc == EXIT_RESUMABLE:
+        from orchardgen.cluster.scheduler import requeue_this_job
+
+        requeue_this_job()
+    return rc
+
+
+def run_for_submitit(argv: list[str]) -> int:
+    """The function submitit runs in a job: :func:`run`; status 75 leaves without a result (the job was requeued
+    or is ending: submitit reruns the same call when it runs again), another failure raises."""
+    rc = run(argv)
+    if rc == EXIT_RESUMABLE:
+        raise SystemExit(rc)
+    if rc != 0:
+        raise RuntimeError(f"orchardgen {' '.join(map(str, argv))} exited with status {rc}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(run(sys.argv[1:]))
