@@ -6,7 +6,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from tests import slurm_cluster as _slurm
+
 ROOT = Path(__file__).resolve().parents[1]
+slurm_cluster = _slurm.slurm_cluster  # the session fixture of the `slurm` tests
 LAB_TREES = ROOT.parent / "shared" / "lab-trees"
 
 

@@ -203,6 +203,15 @@ def stop(d: Path, timeout: float = 20.0) -> None:
         pids = json.loads(rec_path.read_text())["pids"]
     except (OSError, ValueError, KeyError):
         return
+    if pids.get("slurmctld") and _ours(pids["slurmctld"], "slurmctld"):  # jobs end first: no job outlives it
+        subprocess.run(["scancel", "--full", "--state=RUNNING"], env=env(d), capture_output=True)
+        subprocess.run(["scancel", "--state=PENDING"], env=env(d), capture_output=True)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            q = subprocess.run(["squeue", "-h", "-o", "%i"], env=env(d), capture_output=True, text=True)
+            if q.returncode != 0 or not q.stdout.strip():
+                break
+            time.sleep(0.5)
     for name in ("slurmd", "slurmctld", "munged"):
         pid = pids.get(name)
         if pid is None or not _ours(pid, name):
