@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 VENV42 := .venv-blender42
 BPY42  ?= 4.2.23
 
-.PHONY: setup dataset train study lint test test-blender42 bench trees clean
+.PHONY: setup dataset train study lint test test-blender42 bench trees clean slurm-up slurm-down
 
 setup: $(STAMP)
 
@@ -80,6 +80,16 @@ bench: setup
 	$(PY) bench/tile_speed.py
 	$(PY) bench/train_speed.py
 	$(PY) bench/refine_speed.py
+
+# A one-node SLURM cluster in $(SLURM_DIR) for trying jobs by hand (needs slurm-wlm and munge; see docs/cluster.md):
+# `make slurm-up`, then `export SLURM_CONF=$(SLURM_DIR)/slurm.conf`; `make slurm-down` stops its daemons.
+SLURM_DIR ?= /tmp/orchardgen-slurm
+
+slurm-up:
+	python3 tools/slurm_local.py up $(SLURM_DIR)
+
+slurm-down:
+	python3 tools/slurm_local.py down $(SLURM_DIR)
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup

@@ -9,7 +9,8 @@ from click.testing import CliRunner
 from tests import slurm_cluster as _slurm
 
 ROOT = Path(__file__).resolve().parents[1]
-slurm_cluster = _slurm.slurm_cluster  # the session fixture of the `slurm` tests
+# the session fixtures of the `slurm` tests
+slurm_cluster, slurm_ref, long_ref = _slurm.slurm_cluster, _slurm.slurm_ref, _slurm.long_ref
 LAB_TREES = ROOT.parent / "shared" / "lab-trees"
 
 

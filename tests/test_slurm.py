@@ -10,30 +10,12 @@ from pathlib import Path
 
 import pytest
 
+from tests import slurm_cluster as _slurm
 from tests.conftest import DATA, run_process
 
 pytestmark = [pytest.mark.slurm, pytest.mark.blender]
-RECIPE = DATA / "slurm_dataset.toml"  # 4 GT-only tasks of 2 frames
-LONG = DATA / "slurm_long.toml"  # 1 task of 80 frames
+RECIPE, LONG = _slurm.RECIPE, _slurm.LONG  # 4 GT-only tasks of 2 frames; 1 task of 80 frames
 TIMEOUT = DATA / "slurm_timeout.toml"  # 1 task of 1,000 frames
-ONE_CPU = {"SLURM_CPUS_PER_TASK": "1"}
-
-
-def _local(tmp_path_factory, recipe, name):
-    out = tmp_path_factory.mktemp(name) / "data"
-    res = run_process("dataset", "build", recipe, "--out", out, env=ONE_CPU)
-    assert res.returncode == 0, res.stderr
-    return out
-
-
-@pytest.fixture(scope="session")
-def slurm_ref(tmp_path_factory):
-    return _local(tmp_path_factory, RECIPE, "slurm_ref")
-
-
-@pytest.fixture(scope="session")
-def long_ref(tmp_path_factory):
-    return _local(tmp_path_factory, LONG, "long_ref")
 
 
 def _shards(d) -> dict:

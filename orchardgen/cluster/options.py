@@ -33,5 +33,13 @@ def pop_resources(kw: dict):
     """Take the resource options out of a command's keyword arguments; returns (Resources, signal_before)."""
     from orchardgen.cluster.resources import Resources
 
+    from orchardgen.errors import InputError
+
     res = Resources.of(**{k: kw.pop(k) for k in RESOURCE_KEYS})
-    return res, kw.pop("signal_before")
+    signal_before = kw.pop("signal_before")
+    if signal_before < 0:
+        raise InputError(f"--signal-before: must be 0 (no warning) or more seconds, got {signal_before}")
+    if signal_before and res.time_s is not None and signal_before >= res.time_s:
+        raise InputError(f"--signal-before: {signal_before} s is not before the end of --time ({res.time_s} s):"
+                         " the job would be told to stop as it starts")
+    return res, signal_before

@@ -175,7 +175,6 @@ def submit_cmd(recipe, out, executor, array_size, parallelism, emit_sbatch, wait
     from orchardgen.dataset.build import prepare, resolve_tasks_per_process
 
     res, signal_before = pop_resources(kw)
-    submit.check_signal(res, signal_before)
     submit.check_values(recipe, out, emit_sbatch, trees_dir)
     resolve_tasks_per_process(tasks_per_process, {"render": {}, "tasks": []})  # a bad value: before any write
     submit.build_argv(recipe, out, 1, trees_dir, tasks_per_process)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from orchardgen.cluster.options import resource_options
+
 
 def accepts(command: str, option: str) -> bool:
     """Whether ``orchardgen <command>`` has the parameter ``option`` (e.g. ``split_seed``)."""
@@ -59,17 +61,18 @@ def _seeds(text):
 @click.option("--seeds", default=None, help="Replace the recipe's seeds, e.g. 0,1.")
 @click.option("--fresh-processes", is_flag=True, help="Run every step in a fresh process (default: in this one; "
               "rendering always runs in a fresh one).")
-@click.option("--partition", default=None, help="slurm: partition.")
-@click.option("--time", "time_min", type=int, default=240, show_default=True, help="slurm: minutes per step.")
-@click.option("--gpus", type=int, default=1, show_default=True, help="slurm: GPUs per step.")
-def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, partition, time_min, gpus):
+@resource_options
+@click.option("--wait", is_flag=True, help="slurm: wait for the jobs, then report the study's steps.")
+def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, wait, **kw):
     """Run a study recipe (studies/small.toml, studies/paper.toml): predictions → calibration sweep → box
     anchors → fine-tuning per box-loss mode and composition → predict → refiner grid → tables and report.html.
     Verified steps are skipped, so a killed study reruns where it stopped."""
+    from orchardgen.cluster.options import pop_resources
     from orchardgen.study import recipe as recipes
     from orchardgen.study import runner
     from orchardgen.study.steps import plan
 
+    res, signal_before = pop_resources(kw)  # "slurm: ..." options, checked before anything is written
     rec = recipes.load(recipe, weights=weights, seeds=_seeds(seeds))
     steps = plan(rec, out, accepts=accepts)
     if dry_run:
@@ -83,13 +86,22 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, p
                    "(rough: per-frame constants; a GPU is much faster for predict/train/refine)")
         return
     if executor == "slurm":
-        params = {"timeout_min": time_min, "gpus_per_node": gpus}
-        if partition:
-            params["slurm_partition"] = partition
-        jobs = runner.submit(out, steps, Path(recipe).resolve(), invoke=invoke, accepts=accepts, weights=weights, seeds=_seeds(seeds), params=params)
+        from orchardgen.cluster import scheduler
+
+        scheduler.check(res)
+        jobs = runner.submit(out, steps, Path(recipe).resolve(), invoke=invoke, accepts=accepts, weights=weights,
+                             seeds=_seeds(seeds), res=res, signal_before=signal_before)
         for sid, jid in jobs:
             click.echo(f"{jid}  {sid}")
-        click.echo(f"submitted {len(jobs)} jobs; rerun `orchardgen study {recipe} --out {out}` to finish or check")
+        click.echo(f"submitted {len(jobs)} jobs (afterok chain); rerun `orchardgen study {recipe} --out {out}"
+                   " --executor slurm` to resubmit what is not verified")
+        if wait:
+            scheduler.wait_for(out, [jid for _, jid in jobs])
+            todo = [s.id for s in steps if s.kind != "tables" and not runner.verified(out, s)]
+            click.echo(f"{len(steps) - len(todo)} of {len(steps)} steps verified"
+                       + (f"; not verified: {', '.join(todo[:5])}" if todo else ""))
+            if todo:
+                raise SystemExit(1)
         return
     res = runner.run_local(out, steps, rec, invoke=invoke, fresh=fresh_processes)
     click.echo(f"study {rec.name}: {res['ran']} steps run, {res['verified']} verified and skipped; "

@@ -13,29 +13,19 @@ requeued when a SIGTERM stopped it after a frame) and ask for the same resources
 
 from __future__ import annotations
 
-import os
 import shlex
-import sys
 from pathlib import Path
 
 from orchardgen import atomic
+from orchardgen.cluster.executor import directive as _directive
+from orchardgen.cluster.executor import interpreter, job_options, slurm_executor, submitit_options
 from orchardgen.cluster.resources import Resources
 from orchardgen.errors import InputError
 
+__all__ = ["interpreter"]  # and what is defined below (tests and callers use submit.interpreter)
+
 ARRAY_NAME = "orchardgen-dataset"
 FINALIZE_NAME = "orchardgen-finalize"
-
-
-def interpreter() -> str:
-    """The Python of the environment orchardgen runs in, as the environment names it.
-
-    ``sys.executable`` is *not* resolved: in a virtualenv it is ``.venv/bin/python``, a link whose target (the
-    base interpreter) does not see the venv's packages. Both the sbatch script and submitit run this one."""
-    exe = sys.executable
-    if not exe:
-        raise InputError("cannot tell which Python runs orchardgen (sys.executable is empty); run it as"
-                         " `python -m orchardgen.cli`")
-    return os.path.abspath(exe)
 
 
 def _plain(option: str, value) -> str:
@@ -45,15 +35,6 @@ def _plain(option: str, value) -> str:
     bad = next((c for c in text if ord(c) < 32 or ord(c) == 127), None)
     if bad is not None:
         raise InputError(f"{option}: must not contain control characters such as a line break, got {text!r}")
-    return text
-
-
-def _directive(option: str, value) -> str:
-    """A value for an ``#SBATCH`` line: sbatch reads quotes like the shell but backslashes as escapes even
-    inside single quotes, so a backslash is refused too."""
-    text = _plain(option, value)
-    if "\\" in text:
-        raise InputError(f"{option}: must not contain a backslash (sbatch reads it as an escape), got {text!r}")
     return text
 
 
@@ -68,14 +49,6 @@ def check_values(recipe_path, data_dir, script=None, trees_dir=None) -> None:
         _plain("--emit-sbatch", script)
         if Path(script).exists() and Path(recipe_path).exists() and Path(script).samefile(recipe_path):
             raise InputError(f"--emit-sbatch: {script} is the recipe it reads; choose another file")
-
-
-def check_signal(res: Resources, signal_before: int) -> None:
-    if signal_before < 0:
-        raise InputError(f"--signal-before: must be 0 (no warning) or more seconds, got {signal_before}")
-    if signal_before and res.time_s is not None and signal_before >= res.time_s:
-        raise InputError(f"--signal-before: {signal_before} s is not before the end of --time"
-                         f" ({res.time_s} s): the job would be told to stop as it starts")
 
 
 def array_spec(indices: list[int]) -> str:
@@ -115,13 +88,6 @@ def build_argv(recipe_path, data_dir, num_tasks: int, trees_dir=None, tasks_per_
     return argv + ["--tasks-per-process", _plain("--tasks-per-process", tasks_per_process)]
 
 
-def job_options(data_dir, res: Resources, signal_before: int) -> list[str]:
-    """The sbatch options of every job of a dataset, array and finalize alike (not the name, array, output)."""
-    data = _directive("--out", Path(data_dir).resolve())
-    return [f"--chdir={data}", "--requeue", "--open-mode=append", *res.sbatch_options()] + \
-        ([f"--signal=TERM@{int(signal_before)}"] if signal_before else [])
-
-
 def _finalize_command(data_dir) -> str:
     q = shlex.quote
     return (f"exec {q(interpreter())} -m orchardgen.cluster.job dataset finalize "
@@ -143,44 +109,27 @@ def submit(recipe_path, data_dir, *, executor: str, num_tasks: int, indices: lis
     finalize = None
     if executor == "slurm":
         ex.update_parameters(name=FINALIZE_NAME, slurm_additional_parameters={
-            **_submitit_options(data_dir, res, signal_before), "dependency": f"afterok:{array_id}",
+            **submitit_options(data_dir, res, signal_before), "dependency": f"afterok:{array_id}",
             "kill-on-invalid-dep": "yes"})
         finalize = ex.submit(run_for_submitit, ["dataset", "finalize", str(Path(data_dir).resolve())]).job_id
     return {"array": array_id, "finalize": finalize, "jobs": jobs}
 
 
-def _submitit_options(data_dir, res: Resources, signal_before: int) -> dict:
-    """:func:`job_options` as submitit's ``slurm_additional_parameters``."""
-    extra = {o[2:].split("=", 1)[0]: (o.split("=", 1)[1] if "=" in o else True)
-             for o in job_options(data_dir, res, signal_before)}
-    # submitit always asks for a warning signal (USR2@90 unless told): ours is SIGTERM (the build ends its frame
-    # on it), and with --signal-before 0 the harmless SIGCONT stands in for none.
-    extra.setdefault("signal", "CONT@1")
-    return extra
-
-
 def make_executor(data_dir, *, executor: str, res: Resources | None = None, signal_before: int = 90,
                   parallelism: int = 1):
     """The submitit executor, running this environment's interpreter (:func:`interpreter`), asking for ``res``
-    with the options of :func:`job_options`."""
-    import submitit
-
+    with the options every job shares (:func:`orchardgen.cluster.executor.job_options`)."""
     res = res or Resources()
-    folder = Path(data_dir).resolve() / "logs" / "submitit" / "%j"
-    python = shlex.quote(interpreter())
+    folder = Path(data_dir).resolve() / "logs" / "submitit"
     if executor == "slurm":
-        ex = submitit.AutoExecutor(folder=str(folder), cluster="slurm", slurm_python=python)
-        params = {"slurm_array_parallelism": parallelism,
-                  "slurm_additional_parameters": _submitit_options(data_dir, res, signal_before)}
-        if res.time_s:
-            params["timeout_min"] = res.submitit_parameters()["timeout_min"]
-        ex.update_parameters(name=ARRAY_NAME, **params)
-    elif executor == "local":
-        ex = submitit.LocalExecutor(folder=str(folder), python=python)
+        return slurm_executor(folder, data_dir, res, signal_before, ARRAY_NAME, parallelism)
+    if executor == "local":
+        import submitit
+
+        ex = submitit.LocalExecutor(folder=str(folder / "%j"), python=shlex.quote(interpreter()))
         ex.update_parameters(timeout_min=res.submitit_parameters().get("timeout_min", 600))
-    else:
-        raise InputError(f"--executor: must be slurm or local, got {executor!r}")
-    return ex
+        return ex
+    raise InputError(f"--executor: must be slurm or local, got {executor!r}")
 
 
 def sbatch_script(recipe_path, data_dir, *, num_tasks: int, indices: list[int] | None = None,

@@ -139,37 +139,76 @@ def run_local(out, steps: list[Step], recipe, *, invoke, fresh: bool = False) ->
     return {"verified": done, "ran": ran}
 
 
+#: steps whose commands want a GPU when the study asks for GPUs (the others are CPU work: staging, calibration)
+GPU_KINDS = ("predict", "train", "refine", "ft_predict", "rf_predict")
+
+
 def _slurm_job(out: str, recipe_path: str, weights, seeds, step_id: str, invoke, accepts) -> None:
-    """What one SLURM job runs: plan again (cheap) and run the named step unless it is verified."""
+    """What one SLURM job runs: plan again (cheap) and run the named step unless it is verified. A step whose
+    command stopped on SIGTERM (status 75: a training run saved ``latest/``) requeues its job, which resumes."""
+    from orchardgen.signals import EXIT_RESUMABLE
     from orchardgen.study import recipe as recipes
     from orchardgen.study.steps import plan
 
     rec = recipes.load(recipe_path, weights=weights, seeds=seeds)
     steps = plan(rec, out, accepts=accepts)
     step = next(s for s in steps if s.id == step_id)
-    if not verified(out, step):
-        run_step(out, step, invoke=invoke, recipe=rec, steps=steps, fresh=True)
+    if verified(out, step):
+        return
+    codes = []
+
+    def run(argv, fresh):
+        codes.append(invoke(argv, fresh))
+        return codes[-1]
+
+    try:
+        run_step(out, step, invoke=run, recipe=rec, steps=steps, fresh=True)
+    except InputError:
+        if codes and codes[-1] == EXIT_RESUMABLE:
+            from orchardgen.cluster.scheduler import requeue_this_job
+
+            requeue_this_job()
+            raise SystemExit(EXIT_RESUMABLE) from None
+        raise
+
+
+def job_name(step: Step) -> str:
+    return "study-" + step.id.replace(":", "-")[:60]
 
 
 def submit(out, steps: list[Step], recipe_path, *, invoke, accepts, weights=None, seeds=None, executor=None,
-           params=None) -> list:
-    """Send every unverified step to SLURM through submitit, each job depending (afterok) on its
-    dependencies' jobs. ``executor`` (a submitit executor) is for tests; default a SLURM AutoExecutor."""
+           res=None, signal_before: int = 90) -> list:
+    """Send every unverified step to SLURM through submitit, each job depending (afterok) on its dependencies'
+    jobs (a job whose dependency failed or was cancelled is removed: ``--kill-on-invalid-dep``; rerun the study
+    to resubmit what is not verified). ``res``: the resources of every job (GPUs only for :data:`GPU_KINDS`).
+    ``executor`` (a submitit executor) is for tests; default a SLURM executor. Refused while jobs of this study
+    are still queued or running (a second submission would run their steps twice)."""
     import submitit
 
-    ex = executor or submitit.AutoExecutor(folder=str(Path(out) / ".submitit"), cluster="slurm")
+    from orchardgen.cluster import scheduler
+    from orchardgen.cluster.executor import slurm_executor, submitit_options
+    from orchardgen.cluster.resources import Resources
+
+    res = res or Resources()
+    cpu_res = Resources(**{**res.__dict__, "gpus": None})
+    if executor is None:
+        live = [j["id"] for j in scheduler.jobs_in(out) if j["state"] in scheduler.ACTIVE]
+        if live:
+            raise InputError(f"--out: {out}: {len(live)} jobs of this study are still queued or running"
+                             f" ({', '.join(live[:5])}); wait for them or scancel them, then rerun")
+    Path(out).mkdir(parents=True, exist_ok=True)
+    ex = executor or slurm_executor(Path(out) / ".submitit", out, res, signal_before, "study")
     jobs: dict[str, object] = {}
     submitted = []
     for s in steps:
         if verified(out, s) and s.kind != "tables":
             continue
         after = [jobs[d].job_id for d in s.deps if d in jobs]
-        extra = {"dependency": "afterok:" + ":".join(after)} if after else {}
-        p = dict(params or {})
         if isinstance(ex, submitit.AutoExecutor):
-            p.setdefault("slurm_additional_parameters", {}).update(extra)
-            p.setdefault("name", "study-" + s.id.replace(":", "-")[:60])
-            ex.update_parameters(**p)
+            extra = submitit_options(out, res if s.kind in GPU_KINDS else cpu_res, signal_before)
+            if after:
+                extra.update({"dependency": "afterok:" + ":".join(after), "kill-on-invalid-dep": "yes"})
+            ex.update_parameters(name=job_name(s), slurm_additional_parameters=extra)
         job = ex.submit(_slurm_job, str(Path(out).resolve()), str(recipe_path), weights, seeds, s.id, invoke, accepts)
         if not isinstance(ex, submitit.AutoExecutor):
             job.result()  # local/debug executors have no dependencies: wait in order
