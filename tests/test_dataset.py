@@ -253,7 +253,7 @@ def test_submit_local_executor_and_sbatch(ref, tmp_path):
     assert res.returncode == 0, res.stderr
     text = script.read_text()
     assert "#SBATCH --array=0-3" in text and "#SBATCH --cpus-per-task=8" in text and "--num-tasks 4" in text
-    assert "#SBATCH --partition=cpu" in text and "#SBATCH --time=120" in text
+    assert "#SBATCH --partition=cpu" in text and "#SBATCH --time=02:00:00" in text
 
 
 def test_failed_task_is_recorded_skipped_and_retried(ref, tmp_path, monkeypatch):

@@ -314,18 +314,19 @@ def test_sigkill_of_predict_mid_run_keeps_the_old_set_whole(data):
 # ------------------------------------------------------------------------------- cluster jobs
 
 def test_sbatch_values_are_quoted_and_newlines_refused(tmp_path):
+    from orchardgen.cluster.resources import Resources
     from orchardgen.dataset import submit
 
     out = tmp_path / "da ta $(touch pwned)"
-    text = submit.sbatch_script(RECIPE, out, array_size=2, partition="gpu a", cpus=4)
-    assert shlex.quote(str(out.resolve())) in text and "#SBATCH --partition='gpu a'" in text
+    text = submit.sbatch_script(RECIPE, out, num_tasks=2, res=Resources.of(partition="gpu", cpus_per_task=4))
+    assert shlex.quote(str(out.resolve())) in text and "#SBATCH --partition=gpu" in text
     assert submit.interpreter() == os.path.abspath(sys.executable)
-    assert f"exec {shlex.quote(os.path.abspath(sys.executable))} -m orchardgen.cli" in text
-    for kw in ({"partition": "cpu\nrm -rf ~"}, {"partition": "a\\b"}):
+    assert f"cmd=({shlex.quote(os.path.abspath(sys.executable))} -m orchardgen.cluster.job dataset build" in text
+    for kw in ({"partition": "cpu\nrm -rf ~"}, {"partition": "a\\b"}, {"partition": "gpu a"}):
         with pytest.raises(InputError, match="--partition"):
-            submit.sbatch_script(RECIPE, out, array_size=2, **kw)
+            Resources.of(**kw)
     with pytest.raises(InputError, match="--out"):
-        submit.sbatch_script(RECIPE, tmp_path / "a\nb", array_size=2)
+        submit.sbatch_script(RECIPE, tmp_path / "a\nb", num_tasks=2)
     res = run_process("dataset", "submit", RECIPE, "--out", tmp_path / "x\ny", "--emit-sbatch", tmp_path / "s.sh")
     assert res.returncode == 2 and "line break" in res.stderr and not (tmp_path / "s.sh").exists()
     assert not [p for p in tmp_path.iterdir() if "\n" in p.name]
@@ -335,7 +336,7 @@ def test_sbatch_values_are_quoted_and_newlines_refused(tmp_path):
     recipe = tmp_path / "r.toml"  # output == input: the script would replace the recipe it was made from
     recipe.write_text("x")
     with pytest.raises(InputError, match="--emit-sbatch"):
-        submit.check_values(recipe, tmp_path / "d", None, recipe)
+        submit.check_values(recipe, tmp_path / "d", script=recipe)
 
 
 @pytest.mark.blender
@@ -345,7 +346,8 @@ def test_emitted_sbatch_script_runs_as_slurm_would(tmp_path):
     script = tmp_path / "job.sbatch"
     res = run_process("dataset", "submit", RECIPE, "--out", out, "--emit-sbatch", script, "--array-size", "1")
     assert res.returncode == 0, res.stderr
-    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "SLURM_ARRAY_TASK_ID": "0"}
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "SLURM_ARRAY_TASK_ID": "0",
+           **{k: os.environ[k] for k in ("PYTHONPATH",) if k in os.environ}}  # a checkout run from source
     res = subprocess.run(["bash", str(script)], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert not (tmp_path / "pwned").exists()
@@ -356,6 +358,7 @@ def test_emitted_sbatch_script_runs_as_slurm_would(tmp_path):
 
 
 def test_submitit_jobs_run_this_environments_python(tmp_path, monkeypatch):
+    from orchardgen.cluster.resources import Resources
     from orchardgen.dataset import submit
 
     fake = tmp_path / "bin"  # submitit's SLURM executor wants an srun on PATH; it is never called here
@@ -365,17 +368,17 @@ def test_submitit_jobs_run_this_environments_python(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ.get('PATH', '')}")
     want = shlex.quote(os.path.abspath(sys.executable))
     for executor in ("slurm", "local"):
-        ex = submit.make_executor(tmp_path, executor=executor, array_size=2, partition="cpu")
+        ex = submit.make_executor(tmp_path, executor=executor, res=Resources.of(partition="cpu"))
         inner = getattr(ex, "_executor", ex)
         assert inner.python == want
-    slurm = submit.make_executor(tmp_path, executor="slurm", array_size=2)._executor
+    slurm = submit.make_executor(tmp_path, executor="slurm")._executor
     assert slurm._submitit_command_str.startswith(f"{want} -u -m submitit.core._submit")
     # The command each job runs imports orchardgen in a bare environment (what a compute node gives it).
     res = subprocess.run([os.path.abspath(sys.executable), "-c", "import orchardgen.dataset.submit"],
                          env={"PATH": "/usr/bin:/bin"}, cwd=tmp_path, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     with pytest.raises(InputError, match="--partition"):
-        submit.make_executor(tmp_path, executor="slurm", array_size=1, partition="a\nb")
+        Resources.of(partition="a\nb")
 
 
 def test_submit_passes_the_trees_folder_to_every_job(tmp_path):
@@ -388,9 +391,9 @@ def test_submit_passes_the_trees_folder_to_every_job(tmp_path):
     res = run_process("dataset", "submit", recipe, "--out", out, "--trees", ROOT / "trees", "--emit-sbatch", script,
                       "--array-size", "3")
     assert res.returncode == 0, res.stderr
-    build_line = next(line for line in script.read_text().splitlines() if line.startswith("exec "))
-    assert build_line.endswith(f"--num-tasks 3 --trees {ROOT / 'trees'} --tasks-per-process auto")
+    build_line = next(line for line in script.read_text().splitlines() if line.startswith("cmd=("))
+    assert build_line.endswith(f"--num-tasks 3 --trees {ROOT / 'trees'} --tasks-per-process auto)")
     assert json.loads((out / "plan.json").read_text())["totals"]["tasks"] == 84
-    assert "--trees" not in submit.sbatch_script(RECIPE, out, array_size=1)
+    assert "--trees" not in submit.sbatch_script(RECIPE, out, num_tasks=1)
     with pytest.raises(InputError, match="--trees: must not contain control characters"):
-        submit.sbatch_script(RECIPE, out, array_size=1, trees_dir=tmp_path / "a\nb")
+        submit.sbatch_script(RECIPE, out, num_tasks=1, trees_dir=tmp_path / "a\nb")
