@@ -115,6 +115,8 @@ def _register() -> None:
     cli.add_command(study.study_cmd)
     from orchardgen.commands import sensors
     dataset.group.add_command(sensors.sensors_cmd)
+    from orchardgen.commands import submit
+    cli.add_command(submit.submit_cmd)
 
 
 _register()

@@ -147,9 +147,11 @@ def test_a_cancelled_task_is_resubmitted_and_nothing_is_lost(slurm_cluster, slur
     running = wait_until("a running array task", lambda: next(
         (j["id"] for j in live(out) if j["state"] == "RUNNING" and j["id"].startswith(array + "_")), None), poll=0.1)
     sh("scancel", running)
+    # dataset status reports it (squeue keeps a finished job for MinJobAge only: look now)
+    wait_until("the cancel in dataset status", lambda: {j["id"]: j["state"] for j in status(out)["jobs"]}.get(
+        running) == "CANCELLED", timeout=30)
     wait_until("the array's end", lambda: not [j for j in live(out) if j["id"].startswith(array + "_")])
     st = status(out)
-    assert {j["id"]: j["state"] for j in st["jobs"]}[running] == "CANCELLED", st["jobs"]
     assert st["missing"] and not (out / "dataset.json").exists()
     res = run_process("dataset", "submit", RECIPE, "--out", out, "--cpus-per-task", "1", "--wait", timeout=600)
     assert res.returncode == 0, res.stderr + res.stdout

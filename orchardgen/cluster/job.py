@@ -17,10 +17,32 @@ import sys
 from orchardgen.signals import EXIT_RESUMABLE
 
 
+def resumed(argv: list[str]) -> list[str]:
+    """``argv`` with ``--resume`` added when this is a requeued job (``SLURM_RESTART_COUNT`` > 0), the command takes
+    ``--resume`` and its ``--out`` holds a checkpoint to resume (``latest/``)."""
+    import os
+    from pathlib import Path
+
+    if int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) < 1 or "--resume" in argv:
+        return argv
+    from orchardgen.commands.submit import _command, out_of
+
+    try:
+        cmd, _ = _command(argv)
+    except Exception:
+        return argv
+    out = out_of(argv)
+    takes = any(p.name == "resume" for p in cmd.params)
+    if takes and out and any((Path(out) / d).exists() for d in ("latest", ".old-latest")):
+        return [*argv, "--resume"]
+    return argv
+
+
 def run(argv: list[str], python: str | None = None) -> int:
     """Run ``orchardgen ARGV`` in a child process and return its exit status; requeue this job on status 75. A
     SIGTERM to this process is passed on to the child (SLURM signals every process of a step, so the child may
-    see it twice: it stops once)."""
+    see it twice: it stops once). A requeued job resumes (:func:`resumed`)."""
+    argv = resumed([str(a) for a in argv])
     child = subprocess.Popen([python or sys.executable, "-m", "orchardgen.cli", *map(str, argv)])
 
     def forward(signum, frame):
@@ -30,12 +52,12 @@ def run(argv: list[str], python: str | None = None) -> int:
     old = signal.signal(signal.SIGTERM, forward)
     try:
         rc = child.wait()
+        if rc == EXIT_RESUMABLE:  # (the requeue ends this job with another SIGTERM: still taken by `forward`)
+            from orchardgen.cluster.scheduler import requeue_this_job
+
+            requeue_this_job()
     finally:
         signal.signal(signal.SIGTERM, old)
-    if rc == EXIT_RESUMABLE:
-        from orchardgen.cluster.scheduler import requeue_this_job
-
-        requeue_this_job()
     return rc
 
 
