@@ -177,6 +177,7 @@ def test_a_preempted_task_ends_its_frame_is_requeued_and_resumes(slurm_cluster, 
     assert "stopped by SIGTERM" in log and "requeued" in log, log[-2000:]
     kept = frames_in_work(out)
     assert 3 <= kept < 80
+    wait_until("the node to release the stopped run", lambda: sh("sinfo", "-h", "-o", "%T").stdout.strip() == "idle")
     sh("scontrol", "update", f"JobId={job}", "StartTime=now")  # a requeued job otherwise waits about 2 minutes
     wait_until("the finalize job", lambda: (out / "dataset.json").is_file() and not live(out), timeout=300)
     side = json.loads(next((out / "sidecars").rglob("*.json")).read_text())

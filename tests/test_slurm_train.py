@@ -50,11 +50,13 @@ def test_submitted_training_is_preempted_requeued_and_resumes(slurm_cluster, slu
     log = (run / f"slurm-{job}.out").read_text()
     assert "SIGTERM" in log and "requeued" in log, log[-2000:]
     stopped_at = json.loads((run / "latest" / "train_state.json").read_text())["global_step"]
+    wait_until("the node to release the stopped run", lambda: sh("sinfo", "-h", "-o", "%T").stdout.strip() == "idle")
     sh("scontrol", "update", f"JobId={job}", "StartTime=now")
     wait_until("the job's end", lambda: fields(job).get("JobState") in ("COMPLETED", "FAILED", None), timeout=300)
     f = fields(job)
+    log = (run / f"slurm-{job}.out").read_text()
     assert f.get("JobState") == "COMPLETED", ({k: f.get(k) for k in ("Reason", "ExitCode", "Restarts")},
-                                              (run / f"slurm-{job}.out").read_text()[-3000:])
+                                              log.splitlines()[-25:])
     final = json.loads((run / "latest" / "train_state.json").read_text())["global_step"]
     assert stopped_at < final
     for sub in ("latest", "best"):
