@@ -17,23 +17,26 @@ import sys
 from orchardgen.signals import EXIT_RESUMABLE
 
 
+def out_of(argv: list[str]) -> str | None:
+    """The value of ``--out`` in a command line (``--out X`` or ``--out=X``)."""
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return None
+
+
 def resumed(argv: list[str]) -> list[str]:
-    """``argv`` with ``--resume`` added when this is a requeued job (``SLURM_RESTART_COUNT`` > 0), the command takes
-    ``--resume`` and its ``--out`` holds a checkpoint to resume (``latest/``)."""
+    """``argv`` with ``--resume`` added when this is a requeued job (``SLURM_RESTART_COUNT`` > 0) and its ``--out``
+    holds a checkpoint to resume (``latest/``: only the learners write one, and each takes ``--resume``)."""
     import os
     from pathlib import Path
 
     if int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) < 1 or "--resume" in argv:
         return argv
-    from orchardgen.commands.submit import _command, out_of
-
-    try:
-        cmd, _ = _command(argv)
-    except Exception:
-        return argv
     out = out_of(argv)
-    takes = any(p.name == "resume" for p in cmd.params)
-    if takes and out and any((Path(out) / d).exists() for d in ("latest", ".old-latest")):
+    if out and any((Path(out) / d).exists() for d in ("latest", ".old-latest")):
         return [*argv, "--resume"]
     return argv
 

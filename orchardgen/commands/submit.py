@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from orchardgen.cluster.job import out_of
 from orchardgen.cluster.options import resource_options
 from orchardgen.errors import InputError
 
@@ -25,16 +26,6 @@ def _command(argv: list[str]):
     if words == 0 or isinstance(cmd, click.Group):
         raise InputError(f"COMMAND: not an orchardgen command: {' '.join(argv[:2]) or '(none)'}")
     return cmd, words
-
-
-def out_of(argv: list[str]) -> str | None:
-    """The value of ``--out`` in a command line (``--out X`` or ``--out=X``)."""
-    for i, a in enumerate(argv):
-        if a == "--out" and i + 1 < len(argv):
-            return argv[i + 1]
-        if a.startswith("--out="):
-            return a.split("=", 1)[1]
-    return None
 
 
 @click.command("submit", context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
