@@ -10,7 +10,8 @@ PYTEST_ARGS ?=
 VENV42 := .venv-blender42
 BPY42  ?= 4.2.23
 
-.PHONY: setup setup-render setup-train dataset train study lint test test-fast test-blender42 bench trees clean
+.PHONY: setup setup-render setup-train dataset train study lint test test-fast test-blender42 bench trees clean \
+	slurm-up slurm-down
 
 # Each target installs what it needs: rendering (the core + bpy), training (+ torch, transformers), or all
 # (+ the test tools). A stamp per extra set; reinstalled when pyproject.toml changes.
@@ -88,6 +89,16 @@ bench: setup
 	$(PY) bench/tile_speed.py
 	$(PY) bench/train_speed.py
 	$(PY) bench/refine_speed.py
+
+# A one-node SLURM cluster in $(SLURM_DIR) for trying jobs by hand (needs slurm-wlm and munge; see docs/cluster.md):
+# `make slurm-up`, then `export SLURM_CONF=$(SLURM_DIR)/slurm.conf`; `make slurm-down` stops its daemons.
+SLURM_DIR ?= /tmp/orchardgen-slurm
+
+slurm-up:
+	python3 tools/slurm_local.py up $(SLURM_DIR)
+
+slurm-down:
+	python3 tools/slurm_local.py down $(SLURM_DIR)
 
 # Regenerate the bundled demo trees from their recorded seeds.
 trees: setup

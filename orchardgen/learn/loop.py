@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from orchardgen.signals import StopOnSignal
 from orchardgen.learn import checkpoint, logs, run as runs
 
 log = logging.getLogger("orchardgen.learn")
@@ -151,7 +152,7 @@ def fit(learner: Learner, run_dir, *, resume: bool = False, max_steps: int | Non
     steps_now = 0
     record = logs.Logs(run, state.step, state.history, writes)
     try:
-        with checkpoint.StopOnSignal() as signals:
+        with StopOnSignal() as signals:
             while state.epoch < learner.epochs and state.stopped is None and halt is None:
                 epoch = state.epoch
                 learner.begin_epoch(epoch)

@@ -135,9 +135,11 @@ def run_step(out, step: Step, *, recipe=None, steps=None, fresh: bool = False) -
         except InputError as exc:
             raise InputError(f"study step {step.id}: {exc}") from None
         except SystemExit as exc:
+            if exc.code == EXIT_RESUMABLE:
+                raise StoppedResumable(f"study step {step.id} stopped (exit {exc.code}): {step.describe()}"
+                                       " (rerun the study to resume it)") from None
             if exc.code not in (0, None):
-                raise InputError(f"study step {step.id} stopped (exit {exc.code}): {step.describe()}"
-                                 + (" (rerun the study to resume it)" if exc.code == EXIT_RESUMABLE else "")) from None
+                raise InputError(f"study step {step.id} stopped (exit {exc.code}): {step.describe()}") from None
     missing = [o for o in step.outputs if not Path(o).exists()]
     if missing:
         raise InputError(f"study step {step.id}: finished without writing {missing[0]}")
@@ -161,36 +163,72 @@ def run_local(out, steps: list[Step], recipe, *, fresh: bool = False) -> dict:
     return {"verified": done, "ran": ran}
 
 
+#: steps whose jobs want a GPU when the study asks for GPUs (the others are CPU work: staging, calibration)
+GPU_KINDS = ("predict", "train", "refine", "ft_predict", "rf_predict")
+
+
+class StoppedResumable(InputError):
+    """A step's job stopped on SIGTERM at a safe point (exit :data:`~orchardgen.vocab.EXIT_RESUMABLE`: a training
+    run saved ``latest/``): rerunning the study (or requeuing its SLURM job) resumes it."""
+
+
 def _slurm_job(out: str, recipe_path: str, weights, seeds, step_id: str) -> None:
-    """What one SLURM job runs: plan again (cheap) and run the named step unless it is verified."""
+    """What one SLURM job runs: plan again (cheap) and run the named step unless it is verified. A step that
+    stopped on SIGTERM requeues its job, which resumes."""
     from orchardgen.study import recipe as recipes
     from orchardgen.study.steps import plan
 
     rec = recipes.load(recipe_path, weights=weights, seeds=seeds)
     steps = plan(rec, out)
     step = next(s for s in steps if s.id == step_id)
-    if not verified(out, step):
+    if verified(out, step):
+        return
+    try:
         run_step(out, step, recipe=rec, steps=steps, fresh=True)
+    except StoppedResumable:
+        from orchardgen.cluster.scheduler import requeue_this_job
+
+        requeue_this_job()
+        raise SystemExit(EXIT_RESUMABLE) from None
 
 
-def submit(out, steps: list[Step], recipe_path, *, weights=None, seeds=None, executor=None, params=None) -> list:
-    """Send every unverified step to SLURM through submitit, each job depending (afterok) on its
-    dependencies' jobs. ``executor`` (a submitit executor) is for tests; default a SLURM AutoExecutor."""
+def job_name(step: Step) -> str:
+    return "study-" + step.id.replace(":", "-")[:60]
+
+
+def submit(out, steps: list[Step], recipe_path, *, weights=None, seeds=None, executor=None, res=None,
+           signal_before: int = 90) -> list:
+    """Send every unverified step to SLURM through submitit, each job depending (afterok) on its dependencies'
+    jobs (a job whose dependency failed or was cancelled is removed: ``--kill-on-invalid-dep``; rerun the study
+    to resubmit what is not verified). ``res``: the resources of every job (GPUs only for :data:`GPU_KINDS`).
+    ``executor`` (a submitit executor) is for tests; default a SLURM executor. Refused while jobs of this study
+    are still queued or running (a second submission would run their steps twice)."""
     import submitit
 
-    ex = executor or submitit.AutoExecutor(folder=str(Path(out) / ".submitit"), cluster="slurm")
+    from orchardgen.cluster import scheduler
+    from orchardgen.cluster.executor import slurm_executor, submitit_options
+    from orchardgen.cluster.resources import Resources
+
+    res = res or Resources()
+    cpu_res = Resources(**{**res.__dict__, "gpus": None})
+    if executor is None:
+        live = [j["id"] for j in scheduler.jobs_in(out) if j["state"] in scheduler.ACTIVE]
+        if live:
+            raise InputError(f"--out: {out}: {len(live)} jobs of this study are still queued or running"
+                             f" ({', '.join(live[:5])}); wait for them or scancel them, then rerun")
+    Path(out).mkdir(parents=True, exist_ok=True)
+    ex = executor or slurm_executor(Path(out) / ".submitit", out, res, signal_before, "study")
     jobs: dict[str, object] = {}
     submitted = []
     for s in steps:
         if verified(out, s) and s.kind != "tables":
             continue
         after = [jobs[d].job_id for d in s.deps if d in jobs]
-        extra = {"dependency": "afterok:" + ":".join(after)} if after else {}
-        p = dict(params or {})
         if isinstance(ex, submitit.AutoExecutor):
-            p.setdefault("slurm_additional_parameters", {}).update(extra)
-            p.setdefault("name", "study-" + s.id.replace(":", "-")[:60])
-            ex.update_parameters(**p)
+            extra = submitit_options(out, res if s.kind in GPU_KINDS else cpu_res, signal_before)
+            if after:
+                extra.update({"dependency": "afterok:" + ":".join(after), "kill-on-invalid-dep": "yes"})
+            ex.update_parameters(name=job_name(s), slurm_additional_parameters=extra)
         job = ex.submit(_slurm_job, str(Path(out).resolve()), str(recipe_path), weights, seeds, s.id)
         if not isinstance(ex, submitit.AutoExecutor):
             job.result()  # local/debug executors have no dependencies: wait in order
