@@ -9,13 +9,13 @@ OPTIONS = (
     click.option("--partition", help="SLURM partition (or a comma-separated list)."),
     click.option("--time", "time", metavar="LIMIT",
                  help="Time limit per job: minutes, MM:SS, HH:MM:SS or D-HH:MM:SS."),
-    click.option("--cpus-per-task", "--cpus", "cpus_per_task", type=int, help="CPUs per job."),
+    click.option("--cpus-per-task", "--cpus", "cpus_per_task", type=click.IntRange(1, 4096), help="CPUs per job."),
     click.option("--mem", metavar="SIZE", help="Memory per job: GB (16) or with a unit (16G, 500M)."),
-    click.option("--gpus", type=int, help="GPUs per job (asked for as --gres=gpu:N)."),
+    click.option("--gpus", type=click.IntRange(0, 1024), help="GPUs per job (asked for as --gres=gpu:N)."),
     click.option("--gres", help="Generic resources, e.g. gpu:a100:1 (GPUs of a type) or other names."),
     click.option("--account", help="SLURM account to charge."),
     click.option("--qos", help="SLURM quality of service."),
-    click.option("--signal-before", "signal_before", type=int, default=90, show_default=True, metavar="SECONDS",
+    click.option("--signal-before", "signal_before", type=click.IntRange(0, 86400), default=90, show_default=True, metavar="SECONDS",
                  help="SIGTERM this long before the time limit: the job stops at a safe point, exits 75 and is"
                       " requeued to resume (0: no warning; the limit then ends it as failed)."),
 )
