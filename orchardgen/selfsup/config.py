@@ -16,11 +16,22 @@ SCHEMA = "orchardgen.selfsup/1"
 POSES = ("predicted", "gt")
 SCORE_MASKS = ("tree", "trunk", "spur", "all")
 SELECT = ("headline", "photometric")
+DEPTH_NETS = ("small", "mogadepth")
+POSE_NETS = ("small", "resnet18")
 
 
 @dataclass(frozen=True)
 class SelfsupConfig:
-    # the model
+    # the model: the small networks (default) or paper 003's published ones (configs/selfsup_mogadepth.toml)
+    depth_net: str = opt("small", choices=DEPTH_NETS,
+                         doc="small (base, cmoga, blocks) | mogadepth (paper 003 at 3.4 M: moga_* keys)")
+    pose_net: str = opt("small", choices=POSE_NETS, doc="small (pose_base) | resnet18 (paper 003: ResNet-18 on the pair)")
+    moga_widths: tuple[int, int, int, int] = opt((48, 48, 88, 136), lo=3, hi=1024,
+                                                 doc="mogadepth: channels at 1/2, 1/4, 1/8, 1/16")
+    moga_n: int = opt(2, lo=0, hi=16, doc="mogadepth: n of the dilation schedule 3 x [(1,2,3) x n + (1,2,5)]")
+    mambasync_stages: tuple[int, ...] = opt((3, 4), lo=2, hi=4, doc="mogadepth: stages (2-4) ending in MambaSync")
+    state_dim: int = opt(64, lo=1, hi=1024, doc="mogadepth: HSMSSD hidden states N")
+    drop_path: float = opt(0.2, lo=0, hi=0.9, doc="mogadepth: largest drop-path rate (rising per block)")
     base: int = opt(12, lo=3, hi=256, doc="channels of the depth encoder's first stage (stages: 1, 2, 3, 4 × base)")
     cmoga: bool = opt(True, doc="CMOGA blocks in encoder stages 3 and 4 (false: plain residual blocks)")
     blocks: int = opt(1, lo=1, hi=16, doc="blocks per stage 3 and 4")
@@ -67,6 +78,8 @@ class SelfsupConfig:
             return "init_depth", f"must lie between min_depth and max_depth, got {self.init_depth}"
         if self.depth_range[0] >= self.depth_range[1]:
             return "depth_range", f"must be [min, max] with min < max, got {list(self.depth_range)}"
+        if len(set(self.mambasync_stages)) != len(self.mambasync_stages):
+            return "mambasync_stages", f"must be distinct, got {list(self.mambasync_stages)}"
         if 0 in self.offsets or len(set(self.offsets)) != len(self.offsets):
             return "offsets", f"must be distinct and non-zero, got {list(self.offsets)}"
         return None

@@ -1,26 +1,28 @@
-"""The depth network (a small encoder–decoder with optional CMOGA blocks) and the pose network.
+"""The depth and pose networks: small ones (the default) and paper 003's published ones, chosen by
+``depth_net`` and ``pose_net`` (:class:`SelfsupModel`).
 
-**DepthNet.** Four encoder stages at 1/2, 1/4, 1/8 and 1/16 of the input: a stem of two 3×3 convolutions
-(the first with stride 2); stage 2 takes stage 1 concatenated with the average-pooled image (the paper's
-resolution-matched input) through a strided 3×3 convolution; stages 3 and 4 are a strided 3×3 convolution
-followed by ``blocks`` CMOGA blocks (``cmoga=True``) or plain residual blocks. The decoder upsamples
-bilinearly with skips from stages 3, 2 and 1 and predicts a sigmoid inverse depth at full, half and quarter
-resolution; :func:`disp_to_depth` maps it to [min_depth, max_depth]. The heads start at the inverse depth of
-``init_depth`` (their bias; weights scaled by 0.1): with ground-truth poses a start far from the scene's
-depth warps every pixel many pixels off, where bilinear sampling gives no useful gradient and the auto-mask
-drops the pixel.
+**DepthNet** (small). Four encoder stages at 1/2, 1/4, 1/8 and 1/16 of the input: a stem of two 3×3
+convolutions (the first with stride 2); stage 2 takes stage 1 concatenated with the average-pooled image (the
+paper's resolution-matched input) through a strided 3×3 convolution; stages 3 and 4 are a strided 3×3
+convolution followed by ``blocks`` CMOGA blocks (``cmoga=True``, :mod:`orchardgen.selfsup.moga`, with
+GroupNorm: CPU batches here are 2–8 samples) or plain residual blocks. 115 k parameters at base 12.
 
-**CMOGA** (after the paper's §3.1.1 and MogaNet): a spatial-aggregation branch — feature decomposition
-Z = GELU(Y + γ_s ⊙ (Y − GAP(Y))), Y = Conv1×1(norm X); parallel depthwise 3×3 convolutions with dilations
-1, 2, 3 on three channel groups of Z, concatenated and mixed; a SiLU gate SiLU(Conv1×1 Z) ⊙ SiLU(·); a
-1×1 projection, added to X — then a channel-aggregation branch: norm, 1×1 expansion, depthwise 3×3, GELU,
-channel interaction h + γ_c ⊙ (h − GELU(W_r h)) with a reduction by 4, 1×1 projection, added. GroupNorm
-(one group) replaces the paper's BatchNorm: CPU batches here are 2–8 samples. γ_s, γ_c start at zero.
+**MogaDepthNet** (``depth_net = "mogadepth"``): :class:`orchardgen.selfsup.moga.MogaEncoder` — CMOGA blocks
+with the paper's full dilation schedule at 1/4, 1/8 and 1/16, MambaSync (:mod:`orchardgen.selfsup.mambasync`)
+ending the 1/8 and 1/16 stages — 3.38 M parameters with the decoder (the paper: 3.4 M).
 
-**PoseNet.** On a 6-channel pair (target ⊕ source, both in [0, 1], centred): strided 3×3 convolutions,
-global average pooling, a 1×1 layer giving axis-angle and translation, scaled by 0.01. The last layer is
-zero-initialised, so an untrained network returns the identity. It predicts T (target camera → source
-camera), the transform :func:`orchardgen.selfsup.warp.synthesize` takes.
+**Decoder** (both): bilinear upsampling with skips from stages 3, 2 and 1 and the input, sigmoid inverse
+depth at full, half and quarter resolution; :func:`disp_to_depth` maps it to [min_depth, max_depth]. The
+heads start at the inverse depth of ``init_depth`` (their bias; weights scaled by 0.1): with ground-truth
+poses a start far from the scene's depth warps every pixel many pixels off, where bilinear sampling gives no
+useful gradient and the auto-mask drops the pixel.
+
+**PoseNet** (small). On a 6-channel pair (target ⊕ source, both in [0, 1], centred): strided 3×3
+convolutions, global average pooling, a 1×1 layer giving axis-angle and translation, scaled by 0.01. The last
+layer is zero-initialised, so an untrained network returns the identity. It predicts T (target camera →
+source camera), the transform :func:`orchardgen.selfsup.warp.synthesize` takes. ``pose_net = "resnet18"``:
+:class:`orchardgen.selfsup.pose_resnet.PoseResNet` (ResNet-18 on the pair, Monodepth2's decoder, 12.5 M),
+with the same interface and the same identity start.
 """
 
 from __future__ import annotations
@@ -31,7 +33,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from orchardgen.selfsup.moga import CMOGA, PUBLISHED_WIDTHS, MogaEncoder, conv_block
 from orchardgen.selfsup.warp import pose_matrix
+
+__all__ = ["CMOGA", "DepthNet", "MogaDepthNet", "PoseNet", "SelfsupModel", "depth_to_disp", "disp_to_depth",
+           "parameter_counts"]
 
 
 def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> torch.Tensor:
@@ -47,44 +53,7 @@ def depth_to_disp(depth: float, min_depth: float, max_depth: float) -> float:
 
 
 def _conv(cin, cout, stride=1):
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(1, cout), nn.GELU())
-
-
-def _splits(ch: int, n: int = 3) -> list[int]:
-    base = ch // n
-    return [base + (1 if i < ch - base * n else 0) for i in range(n)]
-
-
-class CMOGA(nn.Module):
-    def __init__(self, ch: int, dilations=(1, 2, 3), expand: int = 2, reduction: int = 4):
-        super().__init__()
-        self.norm1 = nn.GroupNorm(1, ch)
-        self.proj = nn.Conv2d(ch, ch, 1)
-        self.gamma_s = nn.Parameter(torch.zeros(1, ch, 1, 1))
-        self.gate = nn.Conv2d(ch, ch, 1)
-        self.split = _splits(ch, len(dilations))
-        self.dw = nn.ModuleList(nn.Conv2d(c, c, 3, padding=r, dilation=r, groups=c)
-                                for c, r in zip(self.split, dilations) if c > 0)
-        self.mix = nn.Conv2d(ch, ch, 1)
-        self.out_sa = nn.Conv2d(ch, ch, 1)
-        hidden = ch * expand
-        self.norm2 = nn.GroupNorm(1, ch)
-        self.fc1 = nn.Conv2d(ch, hidden, 1)
-        self.dw2 = nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden)
-        self.reduce = nn.Conv2d(hidden, max(hidden // reduction, 1), 1)
-        self.restore = nn.Conv2d(max(hidden // reduction, 1), hidden, 1)
-        self.gamma_c = nn.Parameter(torch.zeros(1, hidden, 1, 1))
-        self.fc2 = nn.Conv2d(hidden, ch, 1)
-
-    def forward(self, x):
-        y = self.proj(self.norm1(x))
-        z = F.gelu(y + self.gamma_s * (y - y.mean((2, 3), keepdim=True)))
-        parts = torch.split(z, [c for c in self.split if c > 0], dim=1)
-        v = self.mix(torch.cat([dw(p) for dw, p in zip(self.dw, parts)], 1))
-        sa = x + self.out_sa(F.silu(self.gate(z)) * F.silu(v))
-        h = F.gelu(self.dw2(self.fc1(self.norm2(sa))))
-        h = h + self.gamma_c * (h - F.gelu(self.restore(self.reduce(h))))
-        return sa + self.fc2(h)
+    return conv_block(cin, cout, stride, "group")
 
 
 class ResBlock(nn.Module):
@@ -96,18 +65,11 @@ class ResBlock(nn.Module):
         return F.gelu(x + self.body(x))
 
 
-class DepthNet(nn.Module):
-    """RGB (B, 3, H, W) in [0, 1], H and W multiples of 16 → sigmoid inverse depths at scales 0, 1, 2
-    (full, half, quarter)."""
+class _Decoder(nn.Module):
+    """The decoder both depth networks share: bilinear upsampling with skips from the encoder's 1/8, 1/4 and
+    1/2 features and the input, sigmoid inverse depth at full, half and quarter resolution."""
 
-    def __init__(self, base: int = 12, cmoga: bool = True, blocks: int = 1, init_disp: float = 0.5):
-        super().__init__()
-        c = [base, 2 * base, 3 * base, 4 * base]
-        self.stem = nn.Sequential(_conv(3, c[0], 2), _conv(c[0], c[0]))
-        self.down2 = _conv(c[0] + 3, c[1], 2)
-        block = CMOGA if cmoga else ResBlock
-        self.down3 = nn.Sequential(_conv(c[1], c[2], 2), *[block(c[2]) for _ in range(blocks)])
-        self.down4 = nn.Sequential(_conv(c[2], c[3], 2), *[block(c[3]) for _ in range(blocks)])
+    def _make_decoder(self, c, init_disp: float) -> None:
         self.up3 = _conv(c[3] + c[2], c[2])   # 1/8
         self.up2 = _conv(c[2] + c[1], c[1])   # 1/4
         self.up1 = _conv(c[1] + c[0], c[0])   # 1/2
@@ -119,14 +81,7 @@ class DepthNet(nn.Module):
             nn.init.constant_(h.bias, logit)
             h.weight.data.mul_(0.1)
 
-    def forward(self, img):
-        x = img - 0.45
-        f1 = self.stem(x)
-        half = F.avg_pool2d(x, 2)
-        f2 = self.down2(torch.cat([f1, half], 1))
-        f3 = self.down3(f2)
-        f4 = self.down4(f3)
-
+    def _decode(self, x, f1, f2, f3, f4):
         def up(a, skip):
             return torch.cat([F.interpolate(a, size=skip.shape[-2:], mode="bilinear", align_corners=False), skip], 1)
 
@@ -135,6 +90,44 @@ class DepthNet(nn.Module):
         d1 = self.up1(up(d2, f1))
         d0 = self.up0(up(d1, x))
         return [torch.sigmoid(self.heads[0](d0)), torch.sigmoid(self.heads[1](d1)), torch.sigmoid(self.heads[2](d2))]
+
+
+class DepthNet(_Decoder):
+    """RGB (B, 3, H, W) in [0, 1], H and W multiples of 16 → sigmoid inverse depths at scales 0, 1, 2
+    (full, half, quarter)."""
+
+    def __init__(self, base: int = 12, cmoga: bool = True, blocks: int = 1, init_disp: float = 0.5):
+        super().__init__()
+        c = [base, 2 * base, 3 * base, 4 * base]
+        self.stem = nn.Sequential(_conv(3, c[0], 2), _conv(c[0], c[0]))
+        self.down2 = _conv(c[0] + 3, c[1], 2)
+        block = CMOGA if cmoga else ResBlock
+        self.down3 = nn.Sequential(_conv(c[1], c[2], 2), *[block(c[2]) for _ in range(blocks)])
+        self.down4 = nn.Sequential(_conv(c[2], c[3], 2), *[block(c[3]) for _ in range(blocks)])
+        self._make_decoder(c, init_disp)
+
+    def forward(self, img):
+        x = img - 0.45
+        f1 = self.stem(x)
+        f2 = self.down2(torch.cat([f1, F.avg_pool2d(x, 2)], 1))
+        f3 = self.down3(f2)
+        f4 = self.down4(f3)
+        return self._decode(x, f1, f2, f3, f4)
+
+
+class MogaDepthNet(_Decoder):
+    """MogaDepth's depth network at its published scale (:mod:`orchardgen.selfsup.moga`): the CMOGA/MambaSync
+    encoder and the shared decoder on its four feature maps; the same inputs and outputs as :class:`DepthNet`."""
+
+    def __init__(self, widths=PUBLISHED_WIDTHS, n: int = 2, mamba_stages=(3, 4), drop_path: float = 0.2,
+                 state_dim: int = 64, init_disp: float = 0.5):
+        super().__init__()
+        self.encoder = MogaEncoder(widths, n, mamba_stages, state_dim=state_dim, drop_path=drop_path)
+        self._make_decoder(list(widths), init_disp)
+
+    def forward(self, img):
+        x = img - 0.45
+        return self._decode(x, *self.encoder(x))
 
 
 class PoseNet(nn.Module):
@@ -160,9 +153,26 @@ class PoseNet(nn.Module):
 
 
 class SelfsupModel(nn.Module):
-    """The two networks as one module (one state dict, one optimizer)."""
+    """The two networks as one module (one state dict, one optimizer), chosen by ``depth_net`` (small |
+    mogadepth) and ``pose_net`` (small | resnet18)."""
 
     def __init__(self, cfg):
         super().__init__()
-        self.depth = DepthNet(cfg.base, cfg.cmoga, cfg.blocks, depth_to_disp(cfg.init_depth, cfg.min_depth, cfg.max_depth))
-        self.pose = PoseNet(cfg.pose_base)
+        init = depth_to_disp(cfg.init_depth, cfg.min_depth, cfg.max_depth)
+        if cfg.depth_net == "mogadepth":
+            self.depth = MogaDepthNet(cfg.moga_widths, cfg.moga_n, cfg.mambasync_stages, cfg.drop_path,
+                                      cfg.state_dim, init)
+        else:
+            self.depth = DepthNet(cfg.base, cfg.cmoga, cfg.blocks, init)
+        if cfg.pose_net == "resnet18":
+            from orchardgen.selfsup.pose_resnet import PoseResNet
+
+            self.pose = PoseResNet()
+        else:
+            self.pose = PoseNet(cfg.pose_base)
+
+
+def parameter_counts(model: nn.Module) -> dict:
+    """Parameters of the depth and pose networks of a :class:`SelfsupModel`."""
+    return {"depth": sum(p.numel() for p in model.depth.parameters()),
+            "pose": sum(p.numel() for p in model.pose.parameters())}
