@@ -172,25 +172,62 @@ def test_tiny_da2_with_bins_fits_a_constant_plane():
 
 
 def test_two_stage_switch_and_parameter_counts():
-    model = _tiny_bins(bins=16, d_min=0.1, d_max=8.0)
+    from transformers import DepthAnythingForDepthEstimation
+
+    from orchardgen.train.da2 import tiny_config
+
+    torch.manual_seed(0)
+    da2 = DepthAnythingForDepthEstimation(tiny_config(hidden=16))
+    da2.head.max_depth = 8.0
+    x = torch.randn(1, 3, 42, 56)
+    with torch.no_grad():
+        plain = da2(pixel_values=x).predicted_depth
+    model = bins.BinsDepth(da2, bins=16, d_min=0.1, d_max=8.0)
     counts = model.parameter_counts()
     assert sum(counts.values()) == sum(p.numel() for p in model.parameters())
-    assert counts["metric_branch"] > 0 and counts["bins_head"] > 0
+    assert counts["metric_branch"] > 0 and counts["bins_head"] > 0 and counts["relative_head"] > 0
     assert "metric branch" in bins.describe(model, 2) and "epochs 0-1 relative branch only" in bins.describe(model, 2)
-    x = torch.randn(1, 3, 42, 56)
     on = model(pixel_values=x).predicted_depth
     assert bins.set_metric_branch(model, False) == 1
     off = model(pixel_values=x).predicted_depth
-    assert torch.equal(on, off)  # the metric branch joins at zero (zero-initialised projection)
+    assert torch.equal(off, plain)  # stage 1 is the relative backbone alone: encoder, DPT neck, DPT head
+    assert not torch.equal(on, off)
     off.mean().backward()
-    metric = [p for m in (model.head.wt, model.head.mix, model.head.metric_out) for p in m.parameters()]
-    assert all(p.grad is None for p in metric) and model.neck.convs[0].weight.grad is not None
+    module = [p for m in (model.head.wt, model.head.mix, model.head.metric_out, model.head.norm, model.head.logits)
+              for p in m.parameters()]
+    assert all(p.grad is None for p in module)  # the bins module sat out
+    assert model.neck.convs[0].weight.grad is not None and model.head.relative.conv3.weight.grad is not None
     model.zero_grad(set_to_none=True)
     bins.set_metric_branch(model, True)
     with torch.no_grad():
         model.head.metric_out.weight.normal_(0, 0.5)
     model(pixel_values=x).predicted_depth.mean().backward()
     assert all(wt.band_scale.grad is not None and torch.all(wt.band_scale.grad != 0) for wt in model.head.wt)
+    assert all(p.grad is None for p in model.head.relative.parameters())  # the DPT head sits out in stage 2
+
+
+def test_stage_two_from_a_stage_one_run_takes_its_relative_branch(tmp_path):
+    """The paper's stage 1 on other data: a DPT run's best/ as --weights of a bins run."""
+    from transformers import DepthAnythingForDepthEstimation
+
+    from orchardgen.train.config import TrainConfig
+    from orchardgen.train.da2 import tiny_config
+    from orchardgen.train.loop import make_model
+
+    torch.manual_seed(3)
+    stage1 = DepthAnythingForDepthEstimation(tiny_config(hidden=16))
+    stage1.save_pretrained(str(tmp_path / "best"))
+    model, info = make_model(TrainConfig(head="bins", bins=16), str(tmp_path / "best"))
+    assert isinstance(model, bins.BinsDepth) and info["head"] == "bins"
+    want = stage1.state_dict()
+    got = model.state_dict()
+    for k in want:  # encoder, neck and DPT head as stage 1 trained them
+        mine = k.replace("head.", "head.relative.", 1) if k.startswith("head.") else k
+        assert torch.equal(got[mine], want[k]), k
+    x = torch.randn(1, 3, 42, 42)
+    bins.set_metric_branch(model, False)
+    with torch.no_grad():
+        assert torch.equal(model(pixel_values=x).predicted_depth, stage1(pixel_values=x).predicted_depth)
 
 
 def test_save_load_gives_identical_outputs_and_lora_keeps_the_head_trainable(tmp_path):

@@ -19,9 +19,19 @@ Two branches share the DINOv2 encoder and DA2's reassemble stage (the four image
 Bin centres are the midpoints of B equal bins of [d_min, d_max] (``uniform``) or the geometric midpoints of
 B log-equal bins (``log``; d_min > 0); they are a buffer saved with the weights.
 
-Two-stage schedule (the paper trains the relative branch first): with :func:`set_metric_branch` off the
-metric branch is skipped (its parameters get no gradient) and the final head reads the relative features
-alone; switched on, both train jointly.
+Two stages (§3.5: "we remove the WBM and only train the backbone network for relative depth estimation ...
+Subsequently, we simultaneously train our backbone network and WBM"): with :func:`set_metric_branch` off
+the bins module (the metric branch *and* the bins output) is skipped and the prediction is the relative
+branch's own output — DA2's DPT depth head (kept inside :class:`BinsHead` as ``relative``, sigmoid ×
+d_max) on the fused features: encoder + DPT neck + DPT head, the plain metric DA2; switched on, the metric
+branch and the bins output join, the DPT head sits out (no gradient), and all of encoder, neck and bins
+module train jointly. Two ways to run the seed's schedule:
+
+* in one run, ``[model] bins_relative_epochs = N``: the first N epochs are stage 1, on the run's data;
+* in two runs, stage 1 on the data the user names (the paper: KITTI and NYU), stage 2 on the target data:
+  ``train --data STAGE1 --config (head = "dpt")``, then ``train --data TARGET --weights STAGE1_RUN/best
+  --config (head = "bins")``: :class:`BinsDepth` takes the stage-1 model's encoder, neck and DPT head as
+  they were trained (:func:`orchardgen.train.da2.build_model` loads the run's ``best/``).
 
 Saved as ``config.json`` (the DA2 configuration, for the encoder and neck) + ``model.safetensors``
 (encoder, neck and bins-head weights, bin centres included) + ``orchardgen.json`` naming the head and its
@@ -123,8 +133,9 @@ class BinsHead(nn.Module):
     neck features."""
 
     def __init__(self, width: int, bins: int = 128, d_min: float = 0.05, d_max: float = 20.0,
-                 spacing: str = "uniform", levels: int = 4):
+                 spacing: str = "uniform", levels: int = 4, relative: nn.Module | None = None):
         super().__init__()
+        self.relative = relative  # stage 1's output: DA2's DPT head (see the module notes)
         self.wt = nn.ModuleList([WTConv(width) for _ in range(levels)])
         self.mix = nn.ModuleList([nn.Sequential(nn.Conv2d(width, width, 1), nn.ReLU()) for _ in range(levels)])
         self.metric_out = nn.Conv2d(width, width, 1)
@@ -147,7 +158,12 @@ class BinsHead(nn.Module):
         return self.metric_out(m)
 
     def forward(self, fused, levels, out_size):
-        x = fused + self.metric_features(levels, fused.shape[-2:]) if self.metric_branch else fused
+        if not self.metric_branch:  # stage 1: the relative branch alone, through its own DPT head
+            if self.relative is None:
+                raise ValueError("stage 1 (metric branch off) needs the relative branch's DPT head")
+            patch = int(self.relative.patch_size)
+            return self.relative([fused], out_size[0] // patch, out_size[1] // patch)
+        x = fused + self.metric_features(levels, fused.shape[-2:])
         d = expected_depth(self.logits(self.norm(x.permute(0, 2, 3, 1))), self.centres, dim=-1)
         d = F.interpolate(d[:, None], size=out_size, mode="bilinear", align_corners=True)[:, 0]
         return d.clamp(self.d_min, self.d_max)  # a convex combination already; guards rounding only
@@ -156,7 +172,8 @@ class BinsHead(nn.Module):
         def n(mods):
             return sum(p.numel() for m in mods for p in m.parameters())
 
-        return {"metric_branch": n([self.wt, self.mix, self.metric_out]), "bins_head": n([self.norm, self.logits])}
+        return {"metric_branch": n([self.wt, self.mix, self.metric_out]), "bins_head": n([self.norm, self.logits]),
+                "relative_head": n([self.relative]) if self.relative is not None else 0}
 
 
 class BinsDepth(nn.Module):
@@ -173,8 +190,11 @@ class BinsDepth(nn.Module):
         self.config = da2_model.config
         self.config.depth_estimation_type = "metric"
         self.patch = int(self.config.patch_size)
+        relative = da2_model.head  # the DPT depth head: stage 1's output, as a metric DA2 (sigmoid × d_max)
+        relative.activation2 = nn.Sigmoid()  # a relative checkpoint's head ends in a ReLU
+        relative.max_depth = float(d_max)
         self.head = BinsHead(int(self.config.fusion_hidden_size), bins, d_min, d_max, spacing,
-                             len(self.config.neck_hidden_sizes))
+                             len(self.config.neck_hidden_sizes), relative)
 
     def forward(self, pixel_values, **_):
         h, w = pixel_values.shape[-2:]
@@ -209,7 +229,7 @@ def describe(model, relative_epochs: int = 0) -> str:
     stage = ""
     if relative_epochs:
         span = "epoch 0" if relative_epochs == 1 else f"epochs 0-{relative_epochs - 1}"
-        stage = f"; two-stage: {span} relative branch only, then joint"
+        stage = f"; two-stage: {span} relative branch only (DPT head, no bins module), then joint"
     return f"bins head ({h.bins} {h.spacing} bins on [{h.d_min:g}, {h.d_max:g}] m) parameters: {counts}{stage}"
 
 
@@ -237,6 +257,10 @@ def load(directory, info: dict) -> BinsDepth:
     lo, hi = info.get("bins_range", (0.05, 20.0))
     m = BinsDepth(DepthAnythingForDepthEstimation(cfg), int(info.get("bins", 128)), float(lo), float(hi),
                   info.get("bins_spacing", "uniform"))
-    m.load_state_dict(load_file(str(directory / "model.safetensors")))
-    set_metric_branch(m, info.get("bins_metric_branch", True))
+    missing, unexpected = m.load_state_dict(load_file(str(directory / "model.safetensors")), strict=False)
+    metric = info.get("bins_metric_branch", True)
+    old = all(k.startswith("head.relative.") for k in missing)  # saved before stage 1 kept the DPT head
+    if unexpected or (missing and not (old and metric)):
+        raise ValueError(f"weights do not match the bins model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    set_metric_branch(m, metric)
     return m

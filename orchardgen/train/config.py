@@ -12,6 +12,12 @@ from dataclasses import asdict, dataclass
 from orchardgen.config import Table, check_schema, fill, opt
 
 SCHEMA = "orchardgen.train/1"
+OPTIMIZERS = ("adamw", "adam")
+"""``[optim] optimizer``: AdamW (decoupled weight decay, DA2's recipe) | Adam (paper 002; weight decay, if any,
+as an L2 term in the gradient)."""
+SCHEDULES = ("poly", "multistep")
+"""``[optim] schedule``: poly (lr · (1 − step/total)^poly_power, DA2's) | multistep (lr · gamma^k after the
+k-th of ``milestones``, paper 002)."""
 LORA_TARGETS = ("qv", "qkv", "qkvo")
 """``[lora] targets``: which attention projections of every encoder block get adapters (q, k, v, o = output)."""
 
@@ -70,7 +76,14 @@ class TrainConfig:
     head_lr_mult: float = opt(10.0, lo=0, section="optim")
     weight_decay: float = opt(0.01, lo=0, section="optim")
     poly_power: float = opt(0.9, lo=0, section="optim")
+    optimizer: str = opt("adamw", choices=OPTIMIZERS, section="optim", doc="adamw | adam (paper 002)")
+    schedule: str = opt("poly", choices=SCHEDULES, section="optim", doc="poly | multistep (paper 002)")
+    milestones: list[float] = opt([0.6, 0.8], lo=0, hi=1, section="optim",
+                                  doc="multistep: fractions of the run's steps where lr is multiplied by gamma")
+    gamma: float = opt(0.1, lo=0, hi=1, lo_open=True, section="optim", doc="multistep: the factor at each milestone")
     epochs: int = opt(3, lo=1, section="train")
+    iterations: int = opt(0, lo=0, section="train",
+                          doc="0 = `epochs` epochs; N = N optimizer steps in all, epochs repeating the data (paper 002: 50,000)")
     patience: int = opt(2, lo=1, section="train")
     seed: int = opt(0, lo=0, section="train")
     amp: bool = opt(True, section="train", doc="bfloat16 autocast on CUDA")
@@ -119,6 +132,10 @@ class TrainConfig:
             t.fail("data.val_fraction", f"must be < 1 (some trees must train), got {self.val_fraction:g}")
         if self.split_seed is not None and (self.train_split, self.val_split) != ("train", "val"):
             t.fail("data.split_seed", "re-drawn splits are train and val: leave data.train_split and data.val_split")
+        if not (self.silog_weight or self.ssim_weight or self.l1_weight):
+            t.fail("loss.silog_weight", "every loss weight (silog, ssim, l1) is 0: nothing to train on")
+        if list(self.milestones) != sorted(set(self.milestones)):
+            t.fail("optim.milestones", f"must be increasing, got {list(self.milestones)}")
         if self.curriculum_epochs and not self.curriculum_camera_sets:
             t.fail("curriculum.camera_sets", "the curriculum needs the camera sets of its first epochs")
 

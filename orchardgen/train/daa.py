@@ -217,16 +217,30 @@ def _core(model) -> DAADepth:
     return next(m for m in model.modules() if isinstance(m, DAADepth))
 
 
+SEED_TRAINABLE_SHARE = 0.146
+"""Paper 002, §4.4: DAA + DPT head + SFH, "14.6 % of the total parameters" of the ViT-S model (its Table 4's
+own figures, (1.01 + 2.72 + 0.09) / 25.88, give 14.8 %)."""
+
+
+def trainable_share(model) -> tuple[int, int]:
+    """(trainable, total) parameters of the DepthFisheye model inside ``model``."""
+    core = _core(model)
+    return (sum(p.numel() for p in core.parameters() if p.requires_grad),
+            sum(p.numel() for p in core.parameters()))
+
+
 def describe(model) -> str:
-    """One line: the parameter counts by part and what trains."""
+    """One line: the parameter counts by part, what trains and its share of the whole."""
     core = _core(model)
     c = core.parameter_counts()
+    n_train, n_total = trainable_share(core)
     trains = ["adapters"] + (["ScaleFormer head"] if core.scale_head is not None else []) + (
         ["DPT neck and head"] if core.tune_dpt else [])
     return (f"DepthFisheye: frozen encoder {c['encoder']:,}, DPT neck and head {c['dpt']:,}"
             f"{'' if core.tune_dpt else ' (frozen)'}, distortion-aware adapters {c['daa']:,}"
             f" (rank {core.adapters.rank}, SH order {core.sh_order}), ScaleFormer head {c['scaleformer']:,};"
-            f" training {', '.join(trains)}")
+            f" training {', '.join(trains)}: {n_train:,} of {n_total:,} parameters ({100 * n_train / n_total:.1f} %;"
+            f" the paper, DPT trained, ViT-S: {100 * SEED_TRAINABLE_SHARE:.1f} %)")
 
 
 def head_info(model) -> dict:
