@@ -39,6 +39,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, scale: str =
                          + (f" of camera sets {', '.join(cfg.camera_sets)}" if cfg.camera_sets else ""))
     w = Writer(data_dir, name, "metric", {"selfsup_run": str(Path(run_dir).resolve()), "poses": cfg.poses,
                                           "scale": scale, "cmoga": cfg.cmoga,
+                                          "depth_net": cfg.depth_net, "pose_net": cfg.pose_net,
                                           "working_size": [cfg.width, cfg.height]})
     per_seq = []
     size = (cfg.width, cfg.height)
