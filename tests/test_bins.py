@@ -174,25 +174,62 @@ def test_tiny_da2_with_bins_fits_a_constant_plane():
 
 
 def test_two_stage_switch_and_parameter_counts():
-    model = _tiny_bins(bins=16, d_min=0.1, d_max=8.0)
+    from transformers import DepthAnythingForDepthEstimation
+
+    from orchardgen.train.da2 import tiny_config
+
+    torch.manual_seed(0)
+    da2 = DepthAnythingForDepthEstimation(tiny_config(hidden=16))
+    da2.head.max_depth = 8.0
+    x = torch.randn(1, 3, 42, 56)
+    with torch.no_grad():
+        plain = da2(pixel_values=x).predicted_depth
+    model = bins.BinsDepth(da2, bins=16, d_min=0.1, d_max=8.0)
     counts = model.parameter_counts()
     assert sum(counts.values()) == sum(p.numel() for p in model.parameters())
-    assert counts["metric_branch"] > 0 and counts["bins_head"] > 0
+    assert counts["metric_branch"] > 0 and counts["bins_head"] > 0 and counts["relative_head"] > 0
     assert "metric branch" in bins.describe(model, 2) and "epochs 0-1 relative branch only" in bins.describe(model, 2)
-    x = torch.randn(1, 3, 42, 56)
     on = model(pixel_values=x).predicted_depth
     assert bins.set_metric_branch(model, False) == 1
     off = model(pixel_values=x).predicted_depth
-    assert torch.equal(on, off)  # the metric branch joins at zero (zero-initialised projection)
+    assert torch.equal(off, plain)  # stage 1 is the relative backbone alone: encoder, DPT neck, DPT head
+    assert not torch.equal(on, off)
     off.mean().backward()
-    metric = [p for m in (model.head.wt, model.head.mix, model.head.metric_out) for p in m.parameters()]
-    assert all(p.grad is None for p in metric) and model.neck.convs[0].weight.grad is not None
+    module = [p for m in (model.head.wt, model.head.mix, model.head.metric_out, model.head.norm, model.head.logits)
+              for p in m.parameters()]
+    assert all(p.grad is None for p in module)  # the bins module sat out
+    assert model.neck.convs[0].weight.grad is not None and model.head.relative.conv3.weight.grad is not None
     model.zero_grad(set_to_none=True)
     bins.set_metric_branch(model, True)
     with torch.no_grad():
         model.head.metric_out.weight.normal_(0, 0.5)
     model(pixel_values=x).predicted_depth.mean().backward()
     assert all(wt.band_scale.grad is not None and torch.all(wt.band_scale.grad != 0) for wt in model.head.wt)
+    assert all(p.grad is None for p in model.head.relative.parameters())  # the DPT head sits out in stage 2
+
+
+def test_stage_two_from_a_stage_one_run_takes_its_relative_branch(tmp_path):
+    """The paper's stage 1 on other data: a DPT run's best/ as --weights of a bins run."""
+    from transformers import DepthAnythingForDepthEstimation
+
+    from orchardgen.train.config import TrainConfig
+    from orchardgen.train.da2 import tiny_config
+    from orchardgen.train.loop import make_model
+
+    torch.manual_seed(3)
+    stage1 = DepthAnythingForDepthEstimation(tiny_config(hidden=16))
+    stage1.save_pretrained(str(tmp_path / "best"))
+    model, info = make_model(TrainConfig(head="bins", bins=16), str(tmp_path / "best"))
+    assert isinstance(model, bins.BinsDepth) and info["head"] == "bins"
+    want = stage1.state_dict()
+    got = model.state_dict()
+    for k in want:  # encoder, neck and DPT head as stage 1 trained them
+        mine = k.replace("head.", "head.relative.", 1) if k.startswith("head.") else k
+        assert torch.equal(got[mine], want[k]), k
+    x = torch.randn(1, 3, 42, 42)
+    bins.set_metric_branch(model, False)
+    with torch.no_grad():
+        assert torch.equal(model(pixel_values=x).predicted_depth, stage1(pixel_values=x).predicted_depth)
 
 
 def test_save_load_gives_identical_outputs_and_lora_keeps_the_head_trainable(tmp_path):
@@ -270,7 +307,11 @@ def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_
     out = res.stdout + res.stderr
     assert "bins head (64 uniform bins" in out and "epoch 0 relative branch only" in out, out
     history = read_epochs(run)
-    assert len(history) == 4 and history[-1]["train_loss"] < 0.8 * history[0]["train_loss"], history
+    # Stage 1 (epoch 0) trains the DPT head's output, stage 2 a fresh bins output: the loss falls in every epoch
+    # (measured: 1.56, 1.55, 1.46, 1.39) and the validation RMSE by a fifth (7.88 → 6.26 m)
+    loss = [h["train_loss"] for h in history]
+    assert len(history) == 4 and all(b < a for a, b in zip(loss, loss[1:])), history
+    assert history[-1]["val_rmse_per_image"] < 0.85 * history[0]["val_rmse_per_image"], history
     info = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
     assert info["head"] == "bins" and info["bins"] == 64
     res = run_process("predict", "--data", ref, "--run", run, "--name", "bins", "--split", "val", "--input-size",

@@ -347,3 +347,22 @@ def test_a_sample_never_shares_a_read_only_depth_view():
         s = data.to_sample(frame, 70, None)
     s["depth"] += 1.0  # its own memory
     assert float(s["depth"].mean()) == 2.0 and depth.max() == 1.0
+
+
+@pytest.mark.blender
+def test_optimizer_schedule_and_iterations_reach_the_loop(ref, tmp_path):
+    """[optim] optimizer / schedule and [train] iterations (paper 002's recipe) are what the DA2 loop runs: Adam,
+    the multistep factor at every step, and the run's length in steps whatever the epochs."""
+    import json
+
+    from orchardgen.train.loop import train
+
+    cfg = _cfg(optimizer="adam", schedule="multistep", milestones=[0.5], gamma=0.1, iterations=5,
+               max_steps_per_epoch=2, epochs=1, patience=10)
+    s = train(ref, cfg, tmp_path / "run", progress=False)
+    assert s["step"] == 5 and s["epoch"] == 3  # 2 + 2 + 1 steps
+    steps = [json.loads(x) for x in (tmp_path / "run" / "steps.jsonl").read_text().splitlines()]
+    lrs = [next(v for k, v in x.items() if k.startswith("lr")) for x in steps]
+    assert len(lrs) == 5 and lrs[0] == pytest.approx(cfg.lr) and lrs[-1] == pytest.approx(0.1 * cfg.lr)
+    state = json.loads((tmp_path / "run" / "latest" / "train_state.json").read_text())
+    assert state["optimizer"]["param_groups"][0]["decoupled_weight_decay"] is False  # Adam, not AdamW

@@ -38,7 +38,8 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, scale: str =
         raise InputError(f"{data_dir}: no shards in split(s) {', '.join(splits)}"
                          + (f" of camera sets {', '.join(cfg.camera_sets)}" if cfg.camera_sets else ""))
     configs.check_dataset(cfg, ds, "selfsup predict", splits=splits)
-    source = {"poses": cfg.poses, "scale": scale, "cmoga": cfg.cmoga, "working_size": [cfg.width, cfg.height]}
+    source = {"poses": cfg.poses, "scale": scale, "cmoga": cfg.cmoga, "depth_net": cfg.depth_net,
+              "pose_net": cfg.pose_net, "working_size": [cfg.width, cfg.height]}
     per_seq = []
     size = (cfg.width, cfg.height)
 

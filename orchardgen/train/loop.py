@@ -1,6 +1,7 @@
 """Fine-tuning Depth Anything V2 (metric head) on the shards.
 
-AdamW with two parameter groups (encoder at ``lr``, neck and head at ``lr × head_lr_mult``), poly decay
+AdamW (or Adam: ``[optim] optimizer``, :mod:`orchardgen.train.schedule`) with two parameter groups (encoder at
+``lr``, neck and head at ``lr × head_lr_mult``), poly decay (or ``multistep``)
 over all steps, epochs with validation, early stopping with patience. The loop, the checkpoints, ``--resume``
 (only ``patience`` and ``checkpoint_every`` may change: ``epochs`` set the schedule's length) and the run folder
 are the skeleton's (:mod:`orchardgen.learn`); ``latest/`` also holds the model's ``config.json`` and the
@@ -34,7 +35,7 @@ import torch
 from orchardgen.errors import InputError
 from orchardgen.learn import checkpoint, loop as fit, run as runs
 from orchardgen.learn.loop import Learner
-from orchardgen.train import losses
+from orchardgen.train import losses, schedule
 from orchardgen.train.config import TrainConfig
 from orchardgen.train.data import ShardFrames, model_inputs, frame_options, split_record, steps_per_epoch
 
@@ -193,12 +194,11 @@ class DA2Learner(Learner):
         self.core, self.net, self.data_dir, self.info, self.head = core, net, data_dir, info, head
         self.rank, self.world, self.device = rank, world, device
         self.camera_order = cfg.sh_order if cfg.adapter == "daa" else None  # the adapters' camera embedding
-        self.spe = [steps_per_epoch(self.frames(e), cfg.batch_size) for e in range(cfg.epochs)]
-        if cfg.max_steps_per_epoch:
-            self.spe = [min(s, cfg.max_steps_per_epoch) for s in self.spe]
+        # [train] iterations (paper 002) may set the run's length in steps: its epochs repeat the data.
+        self.spe = schedule.epoch_steps(cfg, lambda e: steps_per_epoch(self.frames(e), cfg.batch_size))
+        self.epochs = len(self.spe)
         total = sum(self.spe)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda step: max(0.0, 1.0 - step / max(total, 1)) ** cfg.poly_power)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: schedule.lr_factor(cfg, step, total))
         self.val_ds = ShardFrames(data_dir, cfg.val_split, cfg.size, cfg.seed, False, cfg.camera_sets or None, 0,
                                   cfg.depth_range, camera_order=self.camera_order,
                                   **frame_options(cfg)) if rank == 0 else None
@@ -296,7 +296,7 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
     model, info = make_model(cfg, weights)
     model.to(device).train()
     n_train, n_total = trainable_parameters(model)
-    opt = torch.optim.AdamW(param_groups(model, cfg), weight_decay=cfg.weight_decay)
+    opt = schedule.make_optimizer(param_groups(model, cfg), cfg)
     core = model
     if world > 1:
         # Some DINOv2 parameters (the mask token) take no part in a depth forward pass.
@@ -306,7 +306,7 @@ def train(data_dir, cfg: TrainConfig, run_dir, *, weights: str | None = None, re
                                                       "split": split_record(data_dir, cfg)}, resume)
     if rank == 0:
         log.info(f"model {info['source']} ({'pretrained' if info.get('pretrained') else 'NOT pretrained'}):"
-                 f" {n_train:,} of {n_total:,} parameters trainable; {sum(learner.spe)} steps over {cfg.epochs}"
+                 f" {n_train:,} of {n_total:,} parameters trainable; {sum(learner.spe)} steps over {learner.epochs}"
                  " epochs")
         line = head.describe(core, cfg)
         if line:
