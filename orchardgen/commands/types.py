@@ -141,21 +141,6 @@ def from_field(cls, name: str):
     return t
 
 
-def number_list(text: str, what: str, cast=float, lo=None, hi=None) -> tuple:
-    """'0,1e-5,2' → (0.0, 1e-05, 2.0): finite numbers within bounds, at least one."""
-    try:
-        out = tuple(cast(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise InputError(f"{what}: must be a comma-separated list of numbers, got {text!r}") from None
-    if not out:
-        raise InputError(f"{what}: must list at least one number, got {text!r}")
-    for v in out:
-        why = check_number(float(v), lo, hi)
-        if why:
-            raise InputError(f"{what}: every value {why}")
-    return out
-
-
 def split_options(recorded: str = "the output"):
     """``--split-seed``, ``--split-trees`` and ``--val-fraction`` (parameters ``split_seed``, ``split_trees``,
     ``val_fraction``): re-draw the train/validation trees at read time

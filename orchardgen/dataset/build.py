@@ -22,7 +22,6 @@ accepts the shards.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -103,17 +102,8 @@ def task_lock(data_dir, task):
     process dies). Yields whether this process got it."""
     tid = task["task_id"] if isinstance(task, dict) else str(task)
     p = ids.join(Path(data_dir) / ".locks", "task", tid, ".lock", where="task_id")
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(p, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
-        yield True
-    finally:
-        os.close(fd)
+    with atomic.dir_lock(p, wait=False) as held:
+        yield held
 
 
 def task_job(data_dir, plan: dict, task: dict, out_dir, threads: int, device: str | None = None) -> jobs.RenderJob:
