@@ -10,12 +10,18 @@ from orchardgen.cluster.options import resource_options
 
 
 def _seeds(text):
-    if not text:
+    """--seeds: None when not given; else distinct whole numbers >= 0, at least one."""
+    if text is None:
         return None
     try:
-        return [int(x) for x in text.split(",") if x.strip()]
+        seeds = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise click.BadParameter(f"a comma-separated list of seeds, got {text!r}") from None
+        raise click.BadParameter(f"a comma-separated list of seeds, got {text!r}", param_hint="--seeds") from None
+    if not seeds:
+        raise click.BadParameter(f"must list at least one seed, got {text!r}", param_hint="--seeds")
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise click.BadParameter(f"seeds must be distinct whole numbers >= 0, got {text!r}", param_hint="--seeds")
+    return seeds
 
 
 @click.command("study")
@@ -41,7 +47,10 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, w
     from orchardgen.study.steps import plan
 
     res, signal_before = pop_resources(kw)  # "slurm: ..." options, checked before anything is written
+    from orchardgen.study.checks import check_inputs
+
     rec = recipes.load(recipe, weights=weights, seeds=_seeds(seeds))
+    check_inputs(rec, out, recipe)  # every path, predictor and camera set, before anything is written
     steps = plan(rec, out)
     if dry_run:
         total = 0.0
@@ -58,7 +67,7 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, w
 
         scheduler.check(res)
         jobs = runner.submit(out, steps, Path(recipe).resolve(), weights=weights,
-                             seeds=_seeds(seeds), res=res, signal_before=signal_before)
+                             seeds=rec.seeds, res=res, signal_before=signal_before)
         for sid, jid in jobs:
             click.echo(f"{jid}  {sid}")
         click.echo(f"submitted {len(jobs)} jobs (afterok chain); rerun `orchardgen study {recipe} --out {out}"

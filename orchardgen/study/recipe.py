@@ -7,6 +7,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from orchardgen.config import Table, check_schema, fill, opt
+from orchardgen.errors import InputError
 
 SCHEMA = "orchardgen.study/1"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -223,8 +224,12 @@ def load(path, *, weights: str | None = None, seeds: list[int] | None = None) ->
     rec = replace(rec, folder=str(Path(path).resolve().parent))
     if weights:
         w = str(Path(weights).expanduser().resolve())
+        if not Path(w).exists():
+            raise InputError(f"--weights: {weights}: no such file or directory")
         rec = replace(rec, finetune=replace(rec.finetune, init=w),
                       models=tuple(replace(m, weights=w) if m.weights == "tiny" else m for m in rec.models))
-    if seeds:
+    if seeds is not None:
+        if not seeds or len(set(seeds)) != len(seeds) or any(int(x) < 0 for x in seeds):
+            raise InputError(f"--seeds: must be distinct whole numbers >= 0, at least one, got {list(seeds)}")
         rec = replace(rec, seeds=list(seeds))
     return rec
