@@ -101,6 +101,18 @@ def assert_same(case: Case, a, b):
 
 
 def case(name, ref, seq, pred, cfg) -> Case:
+    if name == "da2-bins":  # paper 001's two stages in one run: killed in stage 1 (no bins module yet)
+        return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
+                    ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
+                    'schema = "orchardgen.train/1"\n[model]\ninit = "tiny"\nhead = "bins"\nbins = 16\n'
+                    'bins_relative_epochs = 1\n[data]\nsize = 28\nbatch_size = 2\nshuffle_buffer = 4\n[optim]\n'
+                    'lr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n')
+    if name == "selfsup-mogadepth":  # paper 003's networks as published (MambaSync, ResNet-18 pose), tiny input
+        return Case(name, seq, ["selfsup", "train", "--data", seq, "--config", cfg, "--size", "64x48", "--device",
+                                "cpu"], ["selfsup", "predict", "--data", seq, "--split", "val", "--device", "cpu"],
+                    'schema = "orchardgen.selfsup/1"\ndepth_net = "mogadepth"\npose_net = "resnet18"\n'
+                    'moga_widths = [8, 8, 16, 16]\nmoga_n = 1\nstate_dim = 8\nbatch = 2\nepochs = 2\n'
+                    'lr = 2e-3\npatience = 2\ncheckpoint_every = 1\n')
     if name == "da2":
         return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
                     ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
@@ -117,10 +129,10 @@ def case(name, ref, seq, pred, cfg) -> Case:
                 'patience = 2\ncheckpoint_every = 1\n')
 
 
-@pytest.mark.parametrize("learner", ["da2", "refine", "selfsup"])
+@pytest.mark.parametrize("learner", ["da2", "refine", "selfsup", "da2-bins", "selfsup-mogadepth"])
 def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(learner, request, tmp_path):
-    ref = request.getfixturevalue("ref") if learner != "selfsup" else None
-    seq = request.getfixturevalue("seq") if learner == "selfsup" else None
+    ref = request.getfixturevalue("ref") if not learner.startswith("selfsup") else None
+    seq = request.getfixturevalue("seq") if learner.startswith("selfsup") else None
     pred = request.getfixturevalue("inputs") if learner == "refine" else None
     cfg = tmp_path / "learner.toml"
     c = case(learner, ref, seq, pred, cfg)
@@ -132,8 +144,11 @@ def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(learner, requ
     assert 0 < state["step"] < steps and not (run / "summary.json").exists()  # it really was cut short
     cli(*c.train, "--out", run, "--resume")
     assert_same(c, base, run)
+    # nothing the killed run was writing is left: no temp file, half-swapped checkpoint or staging folder
+    left = [p for p in run.rglob("*") if p.name.startswith((".tmp-", ".old-")) or p.name.endswith((".tmp", "~"))]
+    assert left == [], left
     # resuming with a setting the stage does not let change is refused, naming the setting
-    res = cli(*c.train, "--out", run, "--resume", *(["--seed", "7"] if learner != "da2" else ["--split-seed", "3"]),
+    res = cli(*c.train, "--out", run, "--resume", *(["--seed", "7"] if not learner.startswith("da2") else ["--split-seed", "3"]),
               check=False)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert ("seed = " in res.stderr) and "--resume" in res.stderr

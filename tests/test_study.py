@@ -230,6 +230,8 @@ def test_sigkill_rerun_skips_verified_steps(ref, tmp_path, cli):
     assert res.stderr.count("verified, skipped") == len(before)
     assert f"{len(before)} verified and skipped" in res.stdout
     assert _tables(out) == _tables(whole)
+    left = [p for p in out.rglob("*") if p.name.endswith((".tmp", "~")) or p.name.startswith((".tmp-", ".old-"))]
+    assert left == [], left  # the killed step's temp files, staging folders and checkpoints were cleaned
 
 
 def test_recipe_errors(tmp_path):

@@ -1,0 +1,52 @@
+"""Write docs/cli.md: every orchardgen command in one table, from the click tree itself.
+
+    python tools/cli_doc.py            # rewrite docs/cli.md
+    python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/test_docs.py)
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
+
+
+def commands(group, path=()):
+    """(path, command) of every command below ``group``, in the order ``--help`` lists them."""
+    for name in group.list_commands(None):
+        cmd = group.get_command(None, name)
+        if isinstance(cmd, click.Group):
+            yield from commands(cmd, path + (name,))
+        else:
+            yield path + (name,), cmd
+
+
+def usage(path, cmd) -> str:
+    args = " ".join(p.human_readable_name for p in cmd.params if isinstance(p, click.Argument))
+    required = " ".join(f"{p.opts[0]} {p.metavar or p.name.upper()}" for p in cmd.params
+                        if isinstance(p, click.Option) and p.required)
+    return " ".join(x for x in ("orchardgen", *path, args, required) if x)
+
+
+def table() -> str:
+    from orchardgen.cli import cli
+
+    lines = ["# Every command", "",
+             "Generated from the command line itself by `python tools/cli_doc.py` (a test checks it is current).",
+             "Each command's `--help` has its options; the topic pages in this folder explain them.", "",
+             "| command | what it does |", "|---|---|"]
+    for path, cmd in commands(cli):
+        what = (cmd.get_short_help_str(limit=150) or "").replace("|", "\\|")
+        lines.append(f"| `{usage(path, cmd).replace('|', chr(92) + '|')}` | {what} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    text = table()
+    if "--check" in sys.argv:
+        sys.exit(0 if DOC.is_file() and DOC.read_text() == text else 1)
+    DOC.write_text(text)
+    print(f"wrote {DOC}")
