@@ -67,9 +67,9 @@ lint: setup
 test: setup lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-# The fast loop: unit tests only (no Blender, no subprocess).
+# The fast loop: every test that renders nothing and needs no cluster (no Blender, no SLURM).
 test-fast: setup
-	$(PY) -m pytest -q -m "not blender and not slow and not subprocess and not slurm" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not blender and not slow and not slurm" $(PYTEST_ARGS)
 
 # The render tests on Blender 4.2 LTS, in a venv of their own.
 $(VENV42)/.installed: pyproject.toml
@@ -81,14 +81,10 @@ $(VENV42)/.installed: pyproject.toml
 test-blender42: $(VENV42)/.installed
 	$(VENV42)/bin/python -m pytest -q -m blender $(PYTEST_ARGS)
 
+# Every bench in bench/ (each prints its figures; bench/README.md has the ones measured here), one after another.
+BENCHES := $(sort $(wildcard bench/*.py))
 bench: setup
-	$(PY) bench/mesh_speed.py
-	$(PY) bench/render_speed.py
-	$(PY) bench/reader_speed.py
-	$(PY) bench/calib_speed.py
-	$(PY) bench/tile_speed.py
-	$(PY) bench/train_speed.py
-	$(PY) bench/refine_speed.py
+	@for b in $(BENCHES); do echo "== $$b"; $(PY) $$b || exit 1; done
 
 # A one-node SLURM cluster in $(SLURM_DIR) for trying jobs by hand (needs slurm-wlm and munge; see docs/cluster.md):
 # `make slurm-up`, then `export SLURM_CONF=$(SLURM_DIR)/slurm.conf`; `make slurm-down` stops its daemons.
