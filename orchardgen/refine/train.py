@@ -135,9 +135,9 @@ def score_doc(acc, score_at: str, target: str, prefix: str = "") -> dict:
             "mask": target}
 
 
-def validate(model, data_dir, cfg: RefineConfig, entries=None) -> dict:
+def validate(model, data_dir, cfg: RefineConfig, entries=None, calibration=None) -> dict:
     """Validation loss and metrics (see the module notes); ``entries``: the validation shards (default: the
-    split's)."""
+    split's); ``calibration``: what :meth:`RefineConfig.calibration` gave (read once by the caller)."""
     from orchardgen.depth.metrics import FLOOR_M, MetricAccumulator
 
     model.eval()
@@ -145,7 +145,7 @@ def validate(model, data_dir, cfg: RefineConfig, entries=None) -> dict:
     acc = MetricAccumulator(FLOOR_M)
     with torch.no_grad():
         for g in view_groups(data_dir, cfg.val_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height),
-                             cfg.calibration(), entries=entries, full=cfg.score_at == "full"):
+                             calibration, entries=entries, full=cfg.score_at == "full"):
             rgb, d, gt = _tensors(g)
             out = model(rgb, d)
             losses.append(float(group_loss(out, gt, g["masks"], cfg)))
@@ -184,10 +184,11 @@ class RefineLearner(Learner):
     log = log
     resumable = RESUMABLE_CHANGES
 
-    def __init__(self, model, opt, cfg: RefineConfig, params, plan, data_dir, val_entries):
+    def __init__(self, model, opt, cfg: RefineConfig, params, plan, data_dir, val_entries, calibration=None):
         super().__init__(model, opt, cfg)
         self.select_key = SELECT[cfg.select]
         self.params, self.plan, self.data_dir, self.val_entries = params, plan, data_dir, val_entries
+        self.calibration = calibration
         self.n_groups = len(plan)
         self.spe = -(-self.n_groups // cfg.batch_size)  # the last batch of an epoch may be smaller
 
@@ -218,7 +219,7 @@ class RefineLearner(Learner):
         return float(loss.detach())
 
     def validate(self, epoch: int) -> dict:
-        return validate(self.model, self.data_dir, self.cfg, self.val_entries)
+        return validate(self.model, self.data_dir, self.cfg, self.val_entries, self.calibration)
 
     def describe(self, row: dict) -> str:
         return (f"train loss {row['train_loss']:.4f}, val loss {row['val_loss']:.4f}, val RMSE per view"
@@ -236,7 +237,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     from orchardgen.dataset.select import split_entries
 
     cfg.check()
-    cfg.calibration()  # a bad calib.json is a one-line error before any work
+    calibration = cfg.calibration()  # read and checked once: a bad calib.json is one line before any work
     run = Path(run_dir)
     if run.exists() and not run.is_dir():
         raise InputError(f"--out: {run} exists and is not a directory")
@@ -261,12 +262,13 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     log.info(f"refiner {cfg.arch} {cfg.model} ({cfg.inputs}, {2 * cfg.pairs} views, fusion"
              f" {'on' if cfg.fusion else 'off'}): {counts['trainable']:,} trainable parameters,"
              f" {counts['frozen']:,} frozen")
-    plan = GroupPlan(data_dir, cfg.train_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), cfg.calibration(),
+    plan = GroupPlan(data_dir, cfg.train_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), calibration,
                      entries=by_split[cfg.train_split])
     if len(plan) == 0:
         raise InputError(f"{data_dir}: no stereo groups of {cfg.pairs} pair(s) with predictions {cfg.pred!r}"
                          f" in split {cfg.train_split!r}")
-    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, data_dir, by_split[cfg.val_split])
+    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, data_dir, by_split[cfg.val_split],
+                            calibration)
     fit.start(run, learner, asdict(cfg), data_dir, {"split_draw": draw, "parameters": counts}, resume)
     model.train()
     state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps)
