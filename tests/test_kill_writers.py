@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import DATA, ROOT, run_process
+from tests.conftest import DATA, ROOT, calibration_json, run_process
 
 pytestmark = pytest.mark.blender  # the reference dataset is rendered once per session
 
@@ -147,10 +147,7 @@ def test_kill_of_predict_at_its_write(pair):
 
 def test_kill_of_calibrate_apply_at_its_write(pair, tmp_path):
     a, b = pair
-    calib = {"schema": "orchardgen.calib/1", "kind": "metric", "space": "depth", "mask": "trunk",
-             "config": {"winsor": [0, 100], "erosion": 0, "min_gt_std": 0.0}, "global": {"alpha": 2.0, "beta": 0.5},
-             "per_shot": {"shots": {}}}
-    (tmp_path / "calib.json").write_text(json.dumps(calib))
+    (tmp_path / "calib.json").write_text(json.dumps(calibration_json(pred="p")))
     for d in (a, b):
         assert run_process("predict", "--data", d, "--predictor", "test-luma", "--name", "p").returncode == 0
     args = lambda d: ["calibrate", "apply", d, "--calib", tmp_path / "calib.json", "--pred", "p",  # noqa: E731

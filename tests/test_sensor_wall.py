@@ -141,4 +141,5 @@ def test_dataset_sensors_writes_previews_of_the_rendered_rig(wall_pairs, tmp_pat
     res = cli("dataset", "preview", data, "--out", tmp_path / "pv")
     assert res.exit_code == 0, res.output
     first_rows = [f["meta"]["frame_id"] for f in wall_pairs[0]]  # its two sheets per shard: the shard's first rows
-    assert sorted(p.name for p in (tmp_path / "pv").iterdir()) == sorted(["index.html"] + [f"{i}.png" for i in first_rows])
+    names = {p.name for p in (tmp_path / "pv").iterdir()}  # the gallery: index.html and each shown frame's panels
+    assert "index.html" in names and all(any(n.startswith(f"{i}.") for n in names) for i in first_rows), names

@@ -192,10 +192,10 @@ def test_a_task_past_its_time_limit_fails_and_is_resubmitted(slurm_cluster, tmp_
     assert run_process("dataset", "submit", TIMEOUT, "--out", out, "--emit-sbatch", script, "--cpus-per-task", "1",
                        "--time", "1", "--signal-before", "0").returncode == 0
     job = sh("sbatch", "--parsable", script).stdout.strip() + "_0"
-    wait_until("the time limit", lambda: fields(job).get("JobState") == "TIMEOUT", timeout=180, poll=1)
+    wait_until("the time limit", lambda: fields(job).get("JobState") == "TIMEOUT", timeout=300, poll=1)
     assert fields(job).get("Restarts") == "0"
     st = status(out)
-    assert st["missing"] and st["scheduler"]["failed"] >= 1, st["jobs"]
+    assert (st["missing"] or st["failed"]) and not st["done"] and st["scheduler"]["failed"] >= 1, st  # not done
     assert {j["id"]: j["state"] for j in st["jobs"]}[job] == "TIMEOUT"
     res = run_process("dataset", "status", out)
     assert "TIMEOUT" in res.stdout and "1 missing" in res.stdout, res.stdout

@@ -49,7 +49,7 @@ def test_submitted_training_is_preempted_requeued_and_resumes(slurm_cluster, slu
         fields(job)), timeout=90)
     log = (run / f"slurm-{job}.out").read_text()
     assert "SIGTERM" in log and "requeued" in log, log[-2000:]
-    stopped_at = json.loads((run / "latest" / "train_state.json").read_text())["global_step"]
+    stopped_at = json.loads((run / "latest" / "train_state.json").read_text())["step"]
     wait_until("the node to release the stopped run", lambda: sh("sinfo", "-h", "-o", "%T").stdout.strip() == "idle")
     sh("scontrol", "update", f"JobId={job}", "StartTime=now")
     wait_until("the job's end", lambda: fields(job).get("JobState") in ("COMPLETED", "FAILED", None), timeout=300)
@@ -57,7 +57,7 @@ def test_submitted_training_is_preempted_requeued_and_resumes(slurm_cluster, slu
     log = (run / f"slurm-{job}.out").read_text()
     assert f.get("JobState") == "COMPLETED", ({k: f.get(k) for k in ("Reason", "ExitCode", "Restarts")},
                                               log.splitlines()[-25:])
-    final = json.loads((run / "latest" / "train_state.json").read_text())["global_step"]
+    final = json.loads((run / "latest" / "train_state.json").read_text())["step"]
     assert stopped_at < final
     for sub in ("latest", "best"):
         x, y = load_file(str(run / sub / "model.safetensors")), load_file(str(base / sub / "model.safetensors"))

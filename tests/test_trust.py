@@ -19,8 +19,9 @@ from tests.conftest import ROOT, run_process
 
 @pytest.fixture
 def data(ref, tmp_path):
+    """A copy of the shared dataset without the prediction sets other tests left in it."""
     d = tmp_path / "data"
-    shutil.copytree(ref, d)
+    shutil.copytree(ref, d, ignore=lambda folder, names: ["predictions"] if folder == str(ref) else [])
     return d
 
 
