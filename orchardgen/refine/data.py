@@ -23,6 +23,8 @@ groups a run already consumed without decoding the shards whose groups were all 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -175,24 +177,44 @@ def _build(ds, ps, entry: dict, plan: list[list[str]], size, calib, full: bool) 
     return groups
 
 
-def _open(data_dir, pred_name: str, calib: dict | None):
-    """The dataset and the prediction set, the set's depth kind checked against ``calib``."""
+@dataclass(frozen=True)
+class RefineInput:
+    """What a refiner reads, opened once: the dataset and the input prediction set (its depth kind checked
+    against the calibration that converts it). A training run opens it once and hands it to every pass."""
+
+    ds: object  # orchardgen.dataset.reader.Dataset
+    ps: object  # orchardgen.depth.predictions.PredictionSet
+    calib: dict | None = None
+
+
+def open_input(data_dir, pred_name: str, calib: dict | None = None) -> RefineInput:
     from orchardgen import dataset
     from orchardgen.depth.predictions import PredictionSet
 
-    ds, ps = dataset.open(data_dir), PredictionSet(data_dir, pred_name)
+    ps = PredictionSet(data_dir, pred_name)
     check_input_kind(ps, calib)
-    return ds, ps
+    return RefineInput(dataset.open(data_dir), ps, calib)
 
 
-def view_groups(data_dir, split: str, pred_name: str, pairs: int = 1, size=(224, 168), calib: dict | None = None,
+def _open(data, pred_name: str, calib: dict | None):
+    """``data``: a :class:`RefineInput` already opened (for this set and calibration), or a dataset folder to
+    open one from."""
+    if isinstance(data, RefineInput):
+        if data.ps.name != pred_name or data.calib is not calib:
+            raise ValueError(f"the opened refiner input holds {data.ps.name!r}, not {pred_name!r}")
+        return data.ds, data.ps
+    src = open_input(data, pred_name, calib)
+    return src.ds, src.ps
+
+
+def view_groups(data, split: str, pred_name: str, pairs: int = 1, size=(224, 168), calib: dict | None = None,
                 camera_set=None, tree=None, entries=None, full: bool = False):
     """Yield groups as dicts of stacked numpy arrays (views first), shard by shard in manifest order.
     ``entries``: these shards (manifest entries) instead of those of ``split``, ``camera_set`` and ``tree``;
     ``full``: the target view's full-resolution ``gt_full`` and ``masks_full`` too."""
     if pairs < 1:
         raise ValueError("pairs must be >= 1")
-    ds, ps = _open(data_dir, pred_name, calib)
+    ds, ps = _open(data, pred_name, calib)
     if entries is None:
         entries = ds.select(split=split, camera_set=camera_set, tree=tree)
     for entry in entries:
@@ -219,12 +241,13 @@ class GroupPlan:
     """The groups of a split, decided without decoding an image; :meth:`stream` gives them in a seeded
     training order, resuming after any number of consumed groups."""
 
-    def __init__(self, data_dir, split: str, pred_name: str, pairs: int = 1, size=(224, 168),
+    def __init__(self, data, split: str, pred_name: str, pairs: int = 1, size=(224, 168),
                  calib: dict | None = None, full: bool = False, entries=None):
-        """``entries``: these shards (selected manifest entries) instead of those of ``split``."""
+        """``data``: a :class:`RefineInput` or a dataset folder; ``entries``: these shards (selected manifest
+        entries) instead of those of ``split``."""
         if pairs < 1:
             raise ValueError("pairs must be >= 1")
-        self.ds, self.ps = _open(data_dir, pred_name, calib)
+        self.ds, self.ps = _open(data, pred_name, calib)
         self.size, self.calib, self.full = size, calib, full
         entries = self.ds.select(split=split) if entries is None else entries
         self.shards = [(e, p) for e in entries for p in [shard_plan(self.ds, self.ps, e, pairs)] if p]

@@ -38,7 +38,7 @@ from orchardgen.errors import InputError
 from orchardgen.learn import loop as fit, run as runs
 from orchardgen.learn.loop import Learner
 from orchardgen.refine.config import RESUMABLE_CHANGES, SELECT, RefineConfig, from_run
-from orchardgen.refine.data import MASK_NAMES, GroupPlan, view_groups
+from orchardgen.refine.data import MASK_NAMES, GroupPlan, RefineInput, open_input, view_groups
 from orchardgen.refine.models import (DinoRGBDRefiner, PaperDinoRefiner, PaperStereoUNet, StereoUNet,
                                       parameter_counts, tiny_dino)
 from orchardgen.train.losses import silog
@@ -135,17 +135,19 @@ def score_doc(acc, score_at: str, target: str, prefix: str = "") -> dict:
             "mask": target}
 
 
-def validate(model, data_dir, cfg: RefineConfig, entries=None, calibration=None) -> dict:
-    """Validation loss and metrics (see the module notes); ``entries``: the validation shards (default: the
-    split's); ``calibration``: what :meth:`RefineConfig.calibration` gave (read once by the caller)."""
+def validate(model, data, cfg: RefineConfig, entries=None) -> dict:
+    """Validation loss and metrics (see the module notes); ``data``: the opened :class:`~orchardgen.refine.data.RefineInput`
+    (or a dataset folder: opened here, with the configuration's calibration); ``entries``: the validation shards
+    (default: the split's)."""
     from orchardgen.depth.metrics import FLOOR_M, MetricAccumulator
 
     model.eval()
     losses = []
     acc = MetricAccumulator(FLOOR_M)
     with torch.no_grad():
-        for g in view_groups(data_dir, cfg.val_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height),
-                             calibration, entries=entries, full=cfg.score_at == "full"):
+        for g in view_groups(data, cfg.val_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height),
+                             data.calib if isinstance(data, RefineInput) else cfg.calibration(), entries=entries,
+                             full=cfg.score_at == "full"):
             rgb, d, gt = _tensors(g)
             out = model(rgb, d)
             losses.append(float(group_loss(out, gt, g["masks"], cfg)))
@@ -184,11 +186,10 @@ class RefineLearner(Learner):
     log = log
     resumable = RESUMABLE_CHANGES
 
-    def __init__(self, model, opt, cfg: RefineConfig, params, plan, data_dir, val_entries, calibration=None):
+    def __init__(self, model, opt, cfg: RefineConfig, params, plan, source, val_entries):
         super().__init__(model, opt, cfg)
         self.select_key = SELECT[cfg.select]
-        self.params, self.plan, self.data_dir, self.val_entries = params, plan, data_dir, val_entries
-        self.calibration = calibration
+        self.params, self.plan, self.source, self.val_entries = params, plan, source, val_entries
         self.n_groups = len(plan)
         self.spe = -(-self.n_groups // cfg.batch_size)  # the last batch of an epoch may be smaller
 
@@ -219,7 +220,7 @@ class RefineLearner(Learner):
         return float(loss.detach())
 
     def validate(self, epoch: int) -> dict:
-        return validate(self.model, self.data_dir, self.cfg, self.val_entries, self.calibration)
+        return validate(self.model, self.source, self.cfg, self.val_entries)
 
     def describe(self, row: dict) -> str:
         return (f"train loss {row['train_loss']:.4f}, val loss {row['val_loss']:.4f}, val RMSE per view"
@@ -262,13 +263,13 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     log.info(f"refiner {cfg.arch} {cfg.model} ({cfg.inputs}, {2 * cfg.pairs} views, fusion"
              f" {'on' if cfg.fusion else 'off'}): {counts['trainable']:,} trainable parameters,"
              f" {counts['frozen']:,} frozen")
-    plan = GroupPlan(data_dir, cfg.train_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), calibration,
+    source = open_input(data_dir, cfg.pred, calibration)  # opened once: the plan and every validation read it
+    plan = GroupPlan(source, cfg.train_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height), calibration,
                      entries=by_split[cfg.train_split])
     if len(plan) == 0:
         raise InputError(f"{data_dir}: no stereo groups of {cfg.pairs} pair(s) with predictions {cfg.pred!r}"
                          f" in split {cfg.train_split!r}")
-    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, data_dir, by_split[cfg.val_split],
-                            calibration)
+    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, source, by_split[cfg.val_split])
     fit.start(run, learner, asdict(cfg), data_dir, {"split_draw": draw, "parameters": counts}, resume)
     model.train()
     state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps)
@@ -304,7 +305,6 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
     the set's source (``split_draw``)."""
     import cv2
 
-    from orchardgen import dataset
     from orchardgen.depth.metrics import FLOOR_M, MetricAccumulator
     from orchardgen.learn.predict import write_set
     from orchardgen.refine.config import SCORE_AT
@@ -315,7 +315,8 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
         raise InputError(f"--score-at: must be one of {', '.join(SCORE_AT)}, got {score_at!r}")
     from orchardgen.dataset.select import split_entries
 
-    ds = dataset.open(data_dir)
+    inp = open_input(data_dir, cfg.pred, cfg.calibration())  # opened once for every split and shard
+    ds = inp.ds
     if not any(v is not None for v in (split_draw or {}).values()):
         split_draw = _draw_options(split_of_run(run_dir))
     if split_draw:
@@ -336,7 +337,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
                 sizes = {}
                 for row in ds.rows(e, columns=["frame_id", "width", "height"], decode=False):
                     sizes[row["frame_id"]] = (row["width"], row["height"])
-                for g in view_groups(data_dir, sp, cfg.pred, cfg.pairs, (cfg.width, cfg.height), cfg.calibration(),
+                for g in view_groups(inp, sp, cfg.pred, cfg.pairs, (cfg.width, cfg.height), inp.calib,
                                      entries=[e], full=score_at == "full"):
                     if g["frame_ids"][0] in out:
                         continue
