@@ -204,5 +204,10 @@ def test_a_task_past_its_time_limit_fails_and_is_resubmitted(slurm_cluster, tmp_
     res = run_process("dataset", "submit", TIMEOUT, "--out", out, "--cpus-per-task", "1")
     assert res.returncode == 0 and "1 of 1 array tasks" in res.stdout, res.stderr + res.stdout
     array = res.stdout.split("submitted array ")[1].split()[0]
-    wait_until("the resubmitted job's own frames", lambda: frames_in_work(out) > kept + 2, timeout=120)
-    sh("scancel", array)  # the rest would take minutes: it is enough that it goes on where the first stopped
+    done = out / "dataset.json"
+    wait_until("the resubmitted job's own frames", lambda: frames_in_work(out) > kept + 2 or done.is_file(),
+               timeout=120)
+    sh("scancel", array)  # the rest may take minutes: it is enough that it goes on where the first stopped
+    if done.is_file():  # a quiet machine renders the rest first: then it rendered only what the first job left
+        side = json.loads(next((out / "sidecars").rglob("*.json")).read_text())
+        assert side["frames_rendered_now"] <= 1000 - kept + 1, side
