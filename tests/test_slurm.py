@@ -15,7 +15,7 @@ from tests.conftest import DATA, run_process
 
 pytestmark = [pytest.mark.slurm, pytest.mark.blender]
 RECIPE, LONG = _slurm.RECIPE, _slurm.LONG  # 4 GT-only tasks of 2 frames; 1 task of 80 frames
-TIMEOUT = DATA / "slurm_timeout.toml"  # 1 task of 1,000 frames
+TIMEOUT = DATA / "slurm_timeout.toml"  # 1 task of 4,000 frames
 
 
 def _shards(d) -> dict:
@@ -200,7 +200,7 @@ def test_a_task_past_its_time_limit_fails_and_is_resubmitted(slurm_cluster, tmp_
     res = run_process("dataset", "status", out)
     assert "TIMEOUT" in res.stdout and "1 missing" in res.stdout, res.stdout
     kept = frames_in_work(out)
-    assert 0 < kept < 1000
+    assert 0 < kept < 4000
     res = run_process("dataset", "submit", TIMEOUT, "--out", out, "--cpus-per-task", "1")
     assert res.returncode == 0 and "1 of 1 array tasks" in res.stdout, res.stderr + res.stdout
     array = res.stdout.split("submitted array ")[1].split()[0]
@@ -210,4 +210,4 @@ def test_a_task_past_its_time_limit_fails_and_is_resubmitted(slurm_cluster, tmp_
     sh("scancel", array)  # the rest may take minutes: it is enough that it goes on where the first stopped
     if done.is_file():  # a quiet machine renders the rest first: then it rendered only what the first job left
         side = json.loads(next((out / "sidecars").rglob("*.json")).read_text())
-        assert side["frames_rendered_now"] <= 1000 - kept + 1, side
+        assert side["frames_rendered_now"] <= 4000 - kept + 1, side
