@@ -131,6 +131,16 @@ def test_device_cuda_without_cuda(ref, tmp_path):
 
 
 @pytest.mark.blender
+def test_a_selection_that_matches_nothing_is_an_error_naming_the_known_ones(ref, tmp_path):
+    res = run_process("dataset", "export", ref, "--out", tmp_path / "val", "--split", "validation")  # HF's name
+    assert res.returncode == 0 and "exported 4 frames" in res.stdout, res.stderr
+    one_line_error(run_process("dataset", "export", ref, "--out", tmp_path / "x", "--camera-set", "arcs"),
+                   "camera_set: 'arcs' matches nothing", "camera sets are box_stereo")
+    one_line_error(run_process("dataset", "export", ref, "--out", tmp_path / "y", "--split", "test"),
+                   "split: 'test' matches nothing", "splits are train, val")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
 def test_structured_and_complex_npy_for_predictions_import(ref, tmp_path):
     from orchardgen import dataset
 

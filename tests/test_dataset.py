@@ -43,7 +43,8 @@ def test_layout_manifest_and_validate(ref):
     assert man["totals"]["frames"] == 12 and man["totals"]["shards"] == 6
     assert sorted(man["splits"]) == ["train", "val"]
     assert sum(len(v) for v in man["splits"].values()) == 3
-    parquet = sorted(p.relative_to(ref) for p in ref.rglob("*.parquet"))
+    # the shared dataset also holds other tests' prediction sets (DATA/predictions/NAME/*.parquet)
+    parquet = sorted(p.relative_to(ref) for p in ref.rglob("*.parquet") if p.relative_to(ref).parts[0] != "predictions")
     assert all(p.parts[0] == "shards" for p in parquet) and len(parquet) == 6
     for s in man["shards"]:
         assert s["path"] == f"shards/{s['split']}/{s['tree_id']}/{s['task_id']}.parquet"

@@ -53,7 +53,29 @@ def test_selection_by_split_tree_set_material_and_view(ref):
     assert left.frame_ids() == [f["frame_id"] for f in left] and left[2]["view"] == "l"
     both = ds.where(view=["l", "r"], split="train")
     assert len(both) == 4 and "4 frames" in repr(both)
-    assert len(ds.where(split="test")) == 0
+    assert len(ds.where(split="val", tree=ds.splits["train"][0])) == 0  # known names, no common frame: empty
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"split": "test"}, "split: 'test' matches nothing in "),
+    ({"split": ["train", "vall"]}, "'vall' matches nothing"),
+    ({"camera_set": "arcs"}, "camera_set: 'arcs' matches nothing"),
+    ({"camera_set": "arcs[0:2]"}, "camera_set: 'arcs' matches nothing"),
+    ({"material": "oak"}, "material: 'oak' matches nothing"),
+    ({"tree": "nope"}, "tree: 'nope' matches nothing"),
+    ({"view": "x"}, "view: 'x' matches nothing"),
+])
+def test_a_name_that_matches_nothing_is_refused_with_the_known_ones(ref, kw, needle):
+    ds = dataset.open(ref)
+    with pytest.raises(InputError, match=needle.replace("[", r"\[")) as err:
+        len(ds.where(**kw))
+    field = next(iter(kw))
+    known = {"split": "train, val", "camera_set": ", ".join(ds.known("camera_set")),
+             "material": "bark_brown", "tree": ds.trees[0], "view": "c"}[field]
+    assert known in str(err.value) and "\n" not in str(err.value)
+    if field != "view":
+        with pytest.raises(InputError, match=field):
+            list(ds.frames(**kw))
 
 
 def test_bad_depth_kind_is_refused(ref):

@@ -87,7 +87,7 @@ def test_bad_output_and_selection_are_one_line(ref, tmp_path, cli):
     res = cli("dataset", "view", ref, "--out", tmp_path / "nope" / "x.rrd")
     assert res.exit_code == 2 and "no such folder" in res.output
     res = cli("dataset", "view", ref, "--out", tmp_path / "x.rrd", "--tree", "no_such_tree")
-    assert res.exit_code == 2 and "no frames match" in res.output
+    assert res.exit_code == 2 and "tree: 'no_such_tree' matches nothing" in res.output and "its trees are" in res.output
     assert list(tmp_path.iterdir()) == []
 
 

@@ -24,6 +24,10 @@ metres (0 = no surface; writable), ``labels`` (H, W) uint8, ``K`` (3, 3), ``cam2
 the pruning ground truth, ``meta`` (the frame's full metadata) and every scalar column (ids, ``shot``,
 ``view``, sizes, ``camera_model``, ``depth_kind``, ...).
 
+A name the dataset does not have (a split, tree, camera set, material or view that would match nothing) is
+refused with the names it has (:class:`orchardgen.errors.InputError`); ``train`` and ``val`` are always
+names of splits, possibly empty ones.
+
 Camera sets may carry position ranges and ``views`` picks one view per rig (:mod:`orchardgen.dataset.select`);
 an entry of :meth:`Dataset.select` then holds ``shots`` / ``views`` and the ``rows`` it keeps, and
 :meth:`Dataset.rows` reads only those rows.
@@ -98,6 +102,26 @@ class Dataset:
     def __iter__(self) -> Iterator[cols.Frame]:
         return iter(self.where())
 
+    def known(self, field: str) -> list[str]:
+        """The names a selection by ``field`` (split, tree, camera_set, material) can take in this dataset."""
+        if field == "split":  # train and val are always names of splits, possibly empty ones
+            return sorted({*self.splits, "train", "val"})
+        key = {"tree": "tree_id"}.get(field, field)
+        return sorted({s[key] for s in self.shards})
+
+    def check_names(self, **wanted) -> None:
+        """Refuse a selection by a name the dataset does not have (a split, tree, camera set or material that
+        would match nothing): one line naming the field, the name and the names it has. None passes."""
+        for field, want in wanted.items():
+            if want is None:
+                continue
+            known = self.known(field)
+            for name in [want] if isinstance(want, str) else list(want):
+                if name not in known:
+                    hint = " ('validation' is accepted for 'val')" if field == "split" else ""
+                    raise InputError(f"{field}: {name!r} matches nothing in {self.root}: its {field.replace('_', ' ')}s"
+                                     f" are {', '.join(known) or 'none'}{hint}")
+
     def select(self, split=None, tree=None, camera_set=None, material=None, views: str = "all",
                view_seed: int = 0) -> list[dict]:
         """Manifest entries of the shards that match (None matches everything; lists allowed). ``camera_set``
@@ -111,6 +135,7 @@ class Dataset:
         selectors = sel.parse_camera_sets(camera_set)
         names = None if selectors is None else [s.name for s in selectors]
         split = self.split_name(split)
+        self.check_names(split=split, tree=tree, camera_set=names, material=material)
 
         def ok(value, want):
             return want is None or value == want or (isinstance(want, (list, tuple, set)) and value in want)
@@ -305,6 +330,11 @@ class Frames:
         self.ds, self.filters, self.depth_kind = ds, filters, depth_kind
         self.view = None if view is None else {view} if isinstance(view, str) else set(view)
         self.entries = ds.select(**filters)
+        if self.view is not None:
+            seen = {v for e in self.entries for v in ds._table(e, ["view"]).column("view").to_pylist()}
+            for v in sorted(self.view - seen):
+                raise InputError(f"view: {v!r} matches nothing in the selected frames of {ds.root}: their views are"
+                                 f" {', '.join(sorted(seen)) or 'none'}")
         self._rows: list[tuple[int, int]] | None = None  # (entry index, row in its file) of each frame
         self._cached: tuple | None = None  # (entry index, row group, first row, table)
 

@@ -219,22 +219,23 @@ def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None
             raise InputError("--split-trees: only with --split-seed")
         if val_fraction is not None:
             raise InputError("--val-fraction: only with --split-seed")
-        trees = {s: sorted(ds.splits.get(s, [])) for s in splits}
+        trees = {s: sorted(ds.splits.get(ds.split_name(s), [])) for s in splits}
         entries = {s: ds.select(split=s, camera_set=camera_set, material=material, views=views,
                                 view_seed=view_seed) for s in splits}
         record = {"split_seed": None, "split_trees": None, "val_fraction": None, "trees": trees}
         return Splits(trees, entries, record)
-    unknown = [s for s in splits if s not in ("train", "val")]
+    unknown = [s for s in splits if s not in ("train", "val", "validation")]
     if unknown:
-        raise InputError(f"--split: with --split-seed the splits are train and val, not {unknown[0]!r}")
+        raise InputError(f"--split: with --split-seed the splits are train and val, not {unknown[0]!r}"
+                         " ('validation' is accepted for 'val')")
     frac = 0.2 if val_fraction is None else val_fraction
     train, val = _draw(ds.trees, seed, split_trees, frac)
-    drawn = {"train": train, "val": val}
+    drawn = {"train": train, "val": val, "validation": val}
     trees = {s: drawn[s] for s in splits}
     entries = {s: ds.select(tree=trees[s], camera_set=camera_set, material=material, views=views,
                             view_seed=view_seed) for s in splits}
     record = {"split_seed": int(seed), "split_trees": len(train) + len(val), "val_fraction": float(frac),
-              "trees": dict(drawn)}
+              "trees": {"train": train, "val": val}}
     return Splits(trees, entries, record)
 
 
