@@ -1,4 +1,4 @@
-"""The paper's own numbers (studies/paper_values.csv), kept as data beside the study that reproduces them."""
+"""The paper's own numbers (orchardgen/study/paper_values.csv), kept as data beside the study that reproduces them."""
 
 import csv
 import re
@@ -7,7 +7,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-CSV = ROOT / "studies" / "paper_values.csv"
+CSV = ROOT / "orchardgen" / "study" / "paper_values.csv"
 PAPER = ROOT.parent / "shared" / "papers" / "004_073d656d576c9ba7.txt"
 
 

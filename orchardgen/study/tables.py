@@ -17,30 +17,11 @@ import math
 from pathlib import Path
 
 from orchardgen import atomic
-from orchardgen.study import learners
+from orchardgen.study import learners, paper
+from orchardgen.study.paper import PAPER_TABLES, TABLE_DATASET
 
 NOT_PRETRAINED = "**NOT PRETRAINED**"
 
-#: The paper's tables (004: TRUNK in 2–8, SPUR in 9–15; every study table has a dataset column, so one
-#: study table is the analogue of a TRUNK and a SPUR table) and the study table that is their analogue.
-PAPER_TABLES = {
-    "1": ("stages", "main results: the best of each stage, per dataset"),
-    "2": ("calibration", "TRUNK: RMSE by model and stage (uncalibrated, calibrated, best preprocessing)"),
-    "3": ("anchors", "TRUNK: box-anchor strategies (base, fix β, fix α, λ-merge)"),
-    "4": ("compositions", "TRUNK: view diversity (half-and-half, box-only, cam-only compositions)"),
-    "5": ("compositions", "TRUNK: data composition ablation of fine-tuning"),
-    "6": ("box_modes", "TRUNK: box-anchor loss modes A–D of fine-tuning"),
-    "7": ("refiner_inputs", "TRUNK: refiner encoder, inputs and depth source"),
-    "8": ("calib_fusion", "TRUNK: refiner calibration (raw, α β, fine-tuned) × fusion, with best epoch"),
-    "9": ("calibration", "SPUR: RMSE by model and stage"),
-    "10": ("anchors", "SPUR: box-anchor strategies"),
-    "11": ("compositions", "SPUR: view diversity"),
-    "12": ("box_modes", "SPUR: box-anchor loss modes"),
-    "13": ("refiner_inputs", "SPUR: refiner encoder, inputs and depth source"),
-    "14": ("calib_fusion", "SPUR: refiner calibration × fusion"),
-    "15": ("stereo_pairs", "SPUR: stereo-pair sweep of the refiners"),
-    "16": ("best_refiners", "the best refiner configuration per encoder"),
-}
 #: Calibrated models scored on each mask: the 'Calib.' column of Tables 2 and 9, on every mask.
 CALIBRATION_EVAL_PAPER = ["2", "9"]
 
@@ -72,6 +53,10 @@ def _fmt(c) -> str:
     return "" if c is None else str(c)
 
 
+#: A frame selection's name where a step says none (today's steps read every frame of their dataset).
+ALL_FRAMES = "all frames"
+
+
 class Table:
     def __init__(self, name, title, columns, *, paper, notes=(), not_pretrained=False, weights=""):
         self.name, self.title, self.columns = name, title, columns
@@ -81,11 +66,63 @@ class Table:
         self.not_pretrained = not_pretrained
         self.weights = weights
         self.sources: list[str] = []
+        self.selections: list[str] = []  # the frame selections its numbers were computed on
+        self.compared: list[str] = []  # our columns that have a paper counterpart in some row
 
     def header(self) -> list[str]:
         lines = [f"Weights: {self.weights}" + (f" — {NOT_PRETRAINED} (a tiny random model or a test "
                                                   "predictor: the numbers test the pipeline, not the method)" if self.not_pretrained else "")]
+        lines.append("Frames: " + ("; ".join(self.selections) or ALL_FRAMES))
+        if self.compared:
+            lines.append("Paper: the paper's value (mean ± std over its seeds) beside ours and Δ = ours − paper;"
+                         " — where a row has no paper counterpart")
         return lines + self.notes
+
+    def compare(self, cells) -> None:
+        """Put the paper's value and ours − paper beside each of our numbers that a cell of ``cells`` (this
+        table's mapping, :class:`~orchardgen.study.paper.Cell`) names: the first cell that matches a row's
+        column is its counterpart. Each compared column gets a paper and a Δ column, and the table a
+        ``paper row`` column; a row without a counterpart shows — there."""
+        for r in self.rows:
+            refs = []
+            for c in cells:
+                if f"paper_{c.ours}" in r or not c.matches(r):
+                    continue
+                v = paper.value(c, f"the study table {self.name}")
+                ours = r.get(c.ours)
+                mean = ours.get("mean") if isinstance(ours, dict) else ours
+                r[f"paper_{c.ours}"] = v.to_json()
+                r[f"diff_{c.ours}"] = None if mean is None else float(mean) - v.mean
+                if (c.table, c.row) not in refs:
+                    refs.append((c.table, c.row))
+            r["paper_row"] = "; ".join(f"Table {t}: {label}" for t, label in refs) or None
+        self.compared = [k for _, k in self.columns if any(f"paper_{k}" in r for r in self.rows)]
+        if not self.compared:
+            for r in self.rows:
+                del r["paper_row"]
+            return
+        cols = []
+        for title, k in self.columns:
+            cols.append((title, k))
+            if k in self.compared:
+                cols += [(f"paper {title}", f"paper_{k}"), (f"Δ {title}", f"diff_{k}")]
+        self.columns = cols + [("paper row", "paper_row")]
+
+    def _paper_key(self, k: str) -> bool:
+        return k == "paper_row" or (k.startswith(("paper_", "diff_")) and k.split("_", 1)[1] in self.compared)
+
+    def cell(self, r: dict, k: str) -> str:
+        """A cell as the Markdown and HTML tables show it."""
+        v = r.get(k)
+        if not self._paper_key(k):
+            return _fmt(v)
+        if v is None:
+            return "—"
+        if k.startswith("diff_"):
+            return f"{v:+.4f}"
+        if isinstance(v, dict):
+            return f"{v['mean']:.4f}" + (f" ± {v['std']:.4f}" if v["std"] is not None else "")
+        return str(v)
 
     def markdown(self) -> str:
         out = [f"# {self.title}", "", f"Analogue of the paper's Table(s) {', '.join(self.paper)}.", ""]
@@ -93,35 +130,51 @@ class Table:
         out.append("| " + " | ".join(c for c, _ in self.columns) + " |")
         out.append("|" + "---|" * len(self.columns))
         for r in self.rows:
-            out.append("| " + " | ".join(_fmt(r.get(k)) for _, k in self.columns) + " |")
+            out.append("| " + " | ".join(self.cell(r, k).replace("|", "\\|") for _, k in self.columns) + " |")
         return "\n".join(out) + "\n"
 
     def csv(self) -> str:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
+        parts = {}  # column key -> the fields of its dict values (mean, std and, for ours, n)
+        for _, k in self.columns:
+            ds = [r[k] for r in self.rows if isinstance(r.get(k), dict)]
+            if ds:
+                parts[k] = ["mean", "std"] + (["n"] if any("n" in d for d in ds) else [])
         head = []
-        for c, k in self.columns:
-            if any(isinstance(r.get(k), dict) for r in self.rows):
-                head += [f"{k}_mean", f"{k}_std", f"{k}_n"]
-            else:
-                head.append(k)
+        for _, k in self.columns:
+            head += [f"{k}_{p}" for p in parts[k]] if k in parts else [k]
         w.writerow(head)
         for r in self.rows:
             row = []
-            for c, k in self.columns:
-                if any(isinstance(x.get(k), dict) for x in self.rows):
-                    v = r.get(k) or {}
-                    row += [_num(v.get("mean")), _num(v.get("std")), v.get("n", "")]
+            for _, k in self.columns:
+                v = r.get(k)
+                if k in parts:
+                    v = v or {}
+                    row += [v.get(p, "") if p == "n" else _num(v.get(p)) for p in parts[k]]
                 else:
-                    row.append(_fmt(r.get(k)))
+                    row.append(_num(v) if isinstance(v, float) else _fmt(v))
             w.writerow(row)
         return buf.getvalue()
 
     def to_json(self) -> dict:
         return {"name": self.name, "title": self.title, "paper_tables": self.paper, "weights": self.weights,
-                "not_pretrained": self.not_pretrained, "notes": self.notes,
+                "not_pretrained": self.not_pretrained, "selections": self.selections, "notes": self.notes,
                 "columns": [{"title": c, "key": k} for c, k in self.columns], "rows": self.rows,
+                "compared": self.compared,
+                "paper_values": {"file": str(paper.VALUES), "paper": "004", "difference": "ours - paper (mean)"},
                 "sources": self.sources, "std": "sample standard deviation (n - 1) over seeds"}
+
+
+def selections_of(rows) -> list[str]:
+    """The distinct frame selections of a table's rows, each with its dataset."""
+    out = []
+    for r in rows:
+        for sel in r.get("selection") or [ALL_FRAMES]:
+            s = f"{r['dataset']}: {sel}" if r.get("dataset") else sel
+            if s not in out:
+                out.append(s)
+    return out
 
 
 def _num(v):
@@ -134,9 +187,15 @@ def _slice(grid: Table, name: str, title: str, paper: list[str], keys: list[tupl
                                                             ("best epoch", "best_epoch"), ("config", "config")],
               paper=paper, weights=grid.weights, not_pretrained=grid.not_pretrained,
               notes=grid.notes[:-1] + [note])
-    t.rows = [dict(r) for r in rows]
+    t.rows = [_plain(r) for r in rows]
     t.sources = grid.sources
+    t.selections = selections_of(t.rows)
     return t
+
+
+def _plain(row: dict) -> dict:
+    """A copy of a row without its paper comparison (a slice compares with its own paper table)."""
+    return {k: v for k, v in row.items() if k != "paper_row" and not k.startswith(("paper_", "diff_"))}
 
 
 def _fewest_pairs(rows):
@@ -266,8 +325,83 @@ def _md_to_html(t: Table) -> str:
         h.append("<p>" + html.escape(line).replace("**NOT PRETRAINED**", "<strong>NOT PRETRAINED</strong>") + "</p>")
     h.append("<table border=1 cellspacing=0 cellpadding=3><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c, _ in t.columns) + "</tr>")
     for r in t.rows:
-        h.append("<tr>" + "".join(f"<td>{html.escape(_fmt(r.get(k)))}</td>" for _, k in t.columns) + "</tr>")
+        h.append("<tr>" + "".join(f"<td>{html.escape(t.cell(r, k))}</td>" for _, k in t.columns) + "</tr>")
     return "\n".join(h + ["</table>"])
+
+
+def paper_table(k: str) -> tuple[list[str], list[list[str]]]:
+    """The paper's Table ``k`` as a header and rows of text (its row label, then each column's mean ± std)."""
+    vals = [v for v in paper.values().values() if v.table == k]
+    labels = list(dict.fromkeys(v.row for v in vals))
+    cols = [c for c in paper.COLUMNS[k] if any(v.column == c for v in vals)]
+    cell = {(v.row, v.column): v for v in vals}
+
+    def fmt(v):
+        return "—" if v is None else f"{v.mean:.4f}" + (f" ± {v.std:.4f}" if v.std is not None else "")
+    return ["row"] + cols, [[label] + [fmt(cell.get((label, c))) for c in cols] for label in labels]
+
+
+def _paper_table_md(k: str) -> str:
+    head, rows = paper_table(k)
+    out = [f"The paper's Table {k} (004): {PAPER_TABLES[k][1]}", "", "| " + " | ".join(head) + " |",
+           "|" + "---|" * len(head)]
+    return "\n".join(out + ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]) + "\n"
+
+
+def _paper_table_html(k: str) -> str:
+    head, rows = paper_table(k)
+    h = [f"<h3>The paper's Table {k} (004)</h3><p>{html.escape(PAPER_TABLES[k][1])}</p>",
+         "<table border=1 cellspacing=0 cellpadding=3><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+         + "</tr>"]
+    h += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows]
+    return "\n".join(h + ["</table>"])
+
+
+#: The recipe section whose steps make each analogue's rows.
+SECTIONS = {"calibration": "calibration", "anchors": "anchor", "compositions": "finetune", "box_modes": "finetune",
+            "refiner_inputs": "refine", "calib_fusion": "refine", "stereo_pairs": "refine", "best_refiners": "refine"}
+#: The refiner grid's rows each slice keeps (refiner_slices).
+SLICE_ROWS = {"refiner_inputs": "fusion on at its fewest pairs", "calib_fusion": "RGB + D at its fewest pairs",
+              "stereo_pairs": "RGB + D with fusion on", "best_refiners": "a validated RMSE"}
+
+
+def _not_made(rec, name: str, dataset: str | None, made: dict) -> str:
+    """Why a paper table's analogue has no rows for its dataset."""
+    rows = f"no {dataset} rows" if dataset else "no rows"
+    sec = SECTIONS.get(name)
+    part = getattr(rec, sec, None) if sec else None
+    if part is not None:
+        if not getattr(part, "enabled", True):
+            return f"{rows}: the recipe's [{sec}] is disabled"
+        ds = getattr(part, "datasets", None)
+        if dataset and ds is not None and dataset not in ds:
+            return f"{rows}: the recipe's [{sec}] datasets are {list(ds)}"
+        if name == "compositions" and not getattr(part, "compositions", True):
+            return f"{rows}: the recipe's [finetune] has no compositions"
+        if name == "box_modes" and not getattr(part, "box_modes", True):
+            return f"{rows}: the recipe's [finetune] has no box_modes"
+    if name in SLICE_ROWS and "refiners" in made:
+        return f"{rows}: the refiner grid has none with {SLICE_ROWS[name]}"
+    if name not in made:
+        return f"{rows}: the study has no {name} table (no step of it wrote a run)"
+    return f"{rows} in the {name} table"
+
+
+def paper_index(rec, tabs: list[Table]) -> dict:
+    """Each paper table: its analogue, made only where the analogue has rows of the paper table's dataset
+    (else the reason), and how many of its rows are compared with that paper table's values."""
+    by = {t.name: t for t in tabs}
+    out = {}
+    for k, (name, what) in PAPER_TABLES.items():
+        d = TABLE_DATASET[k]
+        t = by.get(name)
+        made = t is not None and any(d is None or r.get("dataset") == d for r in t.rows)
+        compared = 0 if t is None else sum(
+            any(isinstance(v, dict) and v.get("table") == k for c, v in r.items() if c.startswith("paper_"))
+            for r in t.rows)
+        out[k] = {"table": name if made else None, "analogue": name, "dataset": d, "what": what, "made": made,
+                  "reason": None if made else _not_made(rec, name, d, by), "compared_rows": compared}
+    return out
 
 
 def write_all(out, rec, steps) -> None:
@@ -283,12 +417,24 @@ def write_all(out, rec, steps) -> None:
         atomic.write_text(tdir / f"{t.name}.json", json.dumps(t.to_json(), indent=1) + "\n")
     figs = _figures(out, tabs, steps)
     made = {t.name for t in tabs}
-    paper = {k: {"table": v[0] if v[0] in made else None, "what": v[1]} for k, v in PAPER_TABLES.items()}
-    md = [f"# Study {rec.name}", "", "Tables: " + ", ".join(f"[{t.name}]({t.name}.md)" for t in tabs), ""]
+    index = paper_index(rec, tabs)
+    # the report opens with Table 1's analogue (the stages table) and the paper's Table 1 beside it
+    first = [t for t in tabs if t.name == "stages"]
+    rest = [t for t in tabs if t.name != "stages"]
+    md = [f"# Study {rec.name}", ""]
     body = [f"<h1>Study {html.escape(rec.name)}</h1>"]
+    if first:
+        md += [first[0].markdown(), _paper_table_md("1")]
+        body.append("<div style='display:flex;gap:2em;align-items:flex-start'><div>" + _md_to_html(first[0])
+                    + "</div><div>" + _paper_table_html("1") + "</div></div>")
+    else:
+        md += [f"Table 1's analogue: not made ({index['1']['reason']})", "", _paper_table_md("1")]
+        body.append(f"<p>Table 1's analogue: not made ({html.escape(index['1']['reason'])})</p>"
+                    + _paper_table_html("1"))
+    md += ["Tables: " + ", ".join(f"[{t.name}]({t.name}.md)" for t in tabs), ""]
     body.append("<p>Paper tables and their analogues: " + html.escape("; ".join(
-        f"{k}: {v['table'] or 'not made'}" for k, v in paper.items())) + "</p>")
-    for t in tabs:
+        f"{k}: {v['table'] or 'not made (' + v['reason'] + ')'}" for k, v in index.items())) + "</p>")
+    for t in rest:
         body.append(_md_to_html(t))
         md += [t.markdown(), ""]
     for name, (p, np_) in figs.items():
@@ -300,6 +446,6 @@ def write_all(out, rec, steps) -> None:
     atomic.write_text(out / "report.html", "<!doctype html><meta charset=utf-8><title>study</title>\n"
                       + "\n".join(body) + "\n")
     atomic.write_text(tdir / "index.json", json.dumps(
-        {"study": rec.name, "seeds": rec.seeds, "tables": sorted(made), "paper_tables": paper,
+        {"study": rec.name, "seeds": rec.seeds, "tables": sorted(made), "paper_tables": index,
          "figures": sorted(figs), "figures_not_pretrained": sorted(k for k, (_, np_) in figs.items() if np_)},
         indent=1) + "\n")
