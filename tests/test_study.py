@@ -159,9 +159,12 @@ def test_micro_study_tables_match_runs(ref, tmp_path, cli):
     # anchors: every strategy of each seed's anchor JSON
     ancs = [json.loads((out / "calib" / "TRUNK" / "rel" / t / "anchor.json").read_text()) for t in tags]
     arows = {r["strategy"]: r for r in json.loads((tables / "anchors.json").read_text())["rows"]}
-    assert set(arows) == set(ancs[0]["strategies"])
-    for k in arows:
+    assert set(arows) == set(ancs[0]["strategies"]) | {"best_lambda_merge"}
+    for k in ancs[0]["strategies"]:
         assert arows[k]["rmse"]["values"] == [a["strategies"][k]["val_rmse_per_image"] for a in ancs]
+    # the paper's λ-merge: each seed at its own best λ
+    assert arows["best_lambda_merge"]["rmse"]["values"] == [
+        a["strategies"][f"lambda_{a['best_lambda']:g}"]["val_rmse_per_image"] for a in ancs]
 
     # fine-tuned models' eval on each seed's validation trees, where eval takes --split-seed
     if "eval_trunk" in row:

@@ -223,3 +223,72 @@ def test_index_report_and_headers_of_a_fake_study(tmp_path):
     assert "<td>SPUR</td><td>calibrated</td><td>depth_pro</td><td>0.4300 ± 0.0141</td><td>—</td><td>—</td>" in html
     md = (out / "tables" / "report.md").read_text()
     assert md.index("# RMSE by stage") < md.index("The paper's Table 1 (004)") < md.index("# Calibration by model")
+
+
+def _refine(tmp_path, dataset, model, inputs, source, pairs, fusion, seed, rmse, best_epoch):
+    from orchardgen.learn.run import RunConfig
+
+    cname = f"{source.replace(':', '-')}_{model}_{inputs}_p{pairs}_{'fusion' if fusion else 'nofusion'}"
+    d = tmp_path / "refine" / dataset / cname / f"s{seed}"
+    d.mkdir(parents=True)
+    val = {"val_rmse_per_view": rmse, "val_rmse_pooled": rmse, "val_abs_rel_per_view": 0.1, "val_frames": 4,
+           "val_pixels": 100}
+    RunSummary.of({"stage": "refine", "stopped": "finished", "step": 4, "epoch": 2, "select": "rmse",
+                   "best_epoch": best_epoch, "best_value": rmse, "best_val": val, "history": [],
+                   "trainable_parameters": 1, "parameters": 1, "record": {"score_at": "working"}}).write(d / "summary.json")
+    RunConfig("refine", {"model": model, "inputs": inputs, "dino": "/w/dinov2-large"}, "data").write(d / "run_config.json")
+    return SimpleNamespace(kind="refine", id=f"refine:{dataset}:{cname}:s{seed}", job=None,
+                           outputs=[str(d / "summary.json")],
+                           meta={"dataset": dataset, "config": cname, "model": model, "inputs": inputs,
+                                 "pairs": pairs, "fusion": fusion, "seed": seed, "source": source,
+                                 "input_set": "depth_pro" if source == "raw" else "ft_mode_anchor_s0",
+                                 "run": str(d), "dino": "/w/dinov2-large", "selection": "box_cam · l/r"})
+
+
+def test_refiner_grid_and_slices_each_beside_their_own_paper_table(tmp_path):
+    from orchardgen.study.specs import build_tables
+
+    steps = [_refine(tmp_path, *a, seed=s, rmse=r, best_epoch=e) for a, runs in (
+        (("SPUR", "cnn", "rgbd", "raw", 1, True), [(0.10, 50), (0.11, 52)]),
+        (("SPUR", "dino", "rgbd", "ft:anchor", 3, True), [(0.05, 20), (0.04, 24)]),
+        (("SPUR", "cnn", "rgbd", "ft:anchor", 4, True), [(0.06, 30), (0.06, 30)]),
+        (("TRUNK", "dino", "rgbd", "ft:anchor", 1, True), [(0.04, 19), (0.05, 21)])) for s, (r, e) in enumerate(runs)]
+    models = [SimpleNamespace(name="depth_pro", source="imported from x", pretrained=True)]
+    rec = _recipe(models=models, finetune=SimpleNamespace(init="/w/da2"),
+                  refine=SimpleNamespace(enabled=True, datasets=["SPUR", "TRUNK"], input="depth_pro"))
+    tabs = {t.name: t for t in build_tables(tmp_path, rec, steps)}
+
+    def row(name, **keys):
+        (r,) = [r for r in tabs[name].rows if all(r[k] == v for k, v in keys.items())]
+        return r
+
+    raw = dict(dataset="SPUR", model="cnn", source="raw")
+    grid = row("refiners", **raw)  # the grid: Table 14 first (it has best epochs)
+    assert grid["paper_row"] == "Table 14: CNN | raw PRO | on | pro"
+    assert grid["paper_rmse"]["mean"] == 0.105 and grid["diff_rmse"] == pytest.approx(0.105 - 0.105)
+    assert grid["paper_best_epoch"]["mean"] == 51.2 and grid["diff_best_epoch"] == pytest.approx(51 - 51.2)
+    assert row("refiner_inputs", **raw)["paper_row"] == "Table 13: CNN (scratch) | RGB + D | Raw PRO"
+    assert row("calib_fusion", **raw)["paper_row"] == "Table 14: CNN | raw PRO | on | pro"
+    sp = row("stereo_pairs", dataset="SPUR", model="dino", pairs=3)
+    assert sp["paper_row"] == "Table 15: 3 | 6" and sp["paper_rmse"]["column"] == "DINO RMSE (m)"
+    assert sp["paper_rmse"]["mean"] == 0.0445 and sp["paper_best_epoch"]["mean"] == 22.8
+    assert row("stereo_pairs", **raw)["paper_row"] is None  # Table 15 is DA2-ft depth only
+    best = row("best_refiners", dataset="TRUNK", model="dino")
+    assert best["paper_row"] == "Table 16: DINOv2 (frozen) | DA2-ft | on" and best["paper_rmse"]["mean"] == 0.0399
+    assert row("best_refiners", dataset="SPUR", model="dino")["paper_row"] is None  # Table 16 is TRUNK's
+    assert tabs["refiners"].selections == ["SPUR: box_cam · l/r", "TRUNK: box_cam · l/r"]
+    stages = {(r["dataset"], r["stage"]): r for r in tabs["stages"].rows}
+    assert stages["SPUR", "refined (dino)"]["paper_rmse"]["mean"] == 0.0445
+    assert stages["SPUR", "refined (cnn)"]["paper_row"] == "Table 1: CNN RGB+D refinement | DA2-ft depth, 4 pairs"
+    assert stages["SPUR", "refined (cnn)"]["which"] == "ft-anchor_cnn_rgbd_p4_fusion"
+    assert stages["TRUNK", "refined (dino)"]["paper_row"] is None
+
+    # refiners that start from another model than Depth Pro: their raw rows have no paper counterpart
+    rec = _recipe(models=[SimpleNamespace(name="da2_vitl", source="weights x", pretrained=True)],
+                  finetune=SimpleNamespace(init="/w/da2"),
+                  refine=SimpleNamespace(enabled=True, datasets=["SPUR", "TRUNK"], input="da2_vitl"))
+    tabs = {t.name: t for t in build_tables(tmp_path, rec, steps)}
+    assert row("refiners", **raw)["paper_row"] is None and row("refiner_inputs", **raw)["paper_row"] is None
+    assert "raw and calibrated depth: no paper counterpart (the paper's refiners start from Depth Pro, [[models]]" \
+           " depth_pro; these from da2_vitl)" in tabs["refiner_inputs"].markdown()
+    assert row("refiners", dataset="SPUR", model="dino")["paper_row"] == "Table 15: 3 | 6"
