@@ -187,7 +187,10 @@ def test_micro_study_tables_match_runs(ref, tmp_path, cli):
         assert sl["paper_tables"] == paper and sl["not_pretrained"] == rf["not_pretrained"]
         (srow,) = sl["rows"]
         assert srow["rmse"] == rrow["rmse"] and srow["config"] == rrow["config"]
-    assert index["paper_tables"]["15"]["table"] == "stereo_pairs"
+    # made only where the analogue has the paper table's dataset: the refiners ran on TRUNK, Table 15 is SPUR's
+    assert index["paper_tables"]["16"]["table"] == "best_refiners" and index["paper_tables"]["16"]["made"]
+    assert index["paper_tables"]["15"]["table"] is None and not index["paper_tables"]["15"]["made"]
+    assert index["paper_tables"]["15"]["reason"] == "no SPUR rows: the recipe's [refine] datasets are ['TRUNK']"
     sets_after = sorted(p.name for p in (ref / "predictions").iterdir()) if (ref / "predictions").is_dir() else []
     assert sets_after == sets_before  # the study's sets stay in the study (other tests may have made theirs)
     assert (out / "data" / "TRUNK" / "predictions" / "rf_calibrated_cnn_rgbd_p1_fusion_s0" / "predictions.json").is_file()
