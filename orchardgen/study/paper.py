@@ -29,7 +29,8 @@ PAPER_TABLES = {
     "1": ("stages", "main results: the best of each stage, per dataset"),
     "2": ("calibration", "TRUNK: RMSE by model and stage (uncalibrated, calibrated, best preprocessing)"),
     "3": ("anchors", "TRUNK: box-anchor strategies (base, fix β, fix α, λ-merge)"),
-    "4": ("compositions", "TRUNK: view diversity (half-and-half, box-only, cam-only compositions)"),
+    "4": ("compositions", "TRUNK: view diversity (half-and-half, box-only, cam-only compositions; Table 5's"
+                          " trunk-mask values, compared there)"),
     "5": ("compositions", "TRUNK: data composition ablation of fine-tuning"),
     "6": ("box_modes", "TRUNK: box-anchor loss modes A–D of fine-tuning"),
     "7": ("refiner_inputs", "TRUNK: refiner encoder, inputs and depth source"),

@@ -4,6 +4,10 @@ Every number comes from a typed document a step wrote (``best.json`` of a calibr
 JSON, ``eval`` reports: :mod:`orchardgen.documents`; a training run's or refiner's ``summary.json``:
 :mod:`orchardgen.study.learners`), as the table specs of :mod:`orchardgen.study.specs` say; each table's JSON
 names those files (``sources``). std is the sample standard deviation (n − 1) over seeds; one run gives "—".
+
+Beside each of our numbers that has a paper counterpart (the spec's mapping, :meth:`Table.compare`) stand the
+paper's value and ours − paper; each header names the frame selections its numbers were computed on;
+``index.json`` lists a paper table as made only where its analogue has rows of that table's dataset.
 """
 
 from __future__ import annotations
