@@ -74,7 +74,7 @@ def test_a_matched_row_shows_the_paper_and_the_difference_an_unmatched_one_a_das
     matched, other = t.rows
     assert matched["paper_rmse"] == {"mean": 0.143, "std": 0.016, "table": "3", "row": "PRO", "column": "Base"}
     assert matched["diff_rmse"] == pytest.approx(0.16 - 0.143)  # the first matching cell is the counterpart
-    assert matched["paper_row"] == "Table 3: PRO" and "paper_rmse" not in other and other["paper_row"] is None
+    assert matched["paper_row"] == "Table 3: PRO" and other["paper_rmse"] is None and other["paper_row"] is None
     assert [c for c, _ in t.columns][-3:] == ["paper RMSE/img", "Δ RMSE/img", "paper row"]
     md = t.markdown().splitlines()
     assert "| TRUNK | depth_pro | base | 0.1600 ± 0.0141 | 0.1430 ± 0.0160 | +0.0170 | Table 3: PRO |" in md
@@ -161,7 +161,7 @@ def test_compositions_by_masking_beside_table_5_with_their_selection(tmp_path):
     assert "| Table 5: Box-only \\| Trunk mask |" in t.markdown()  # a label's | does not split the cell
     assert nomask["paper_rmse"]["mean"] == 0.449 and nomask["paper_row"] == "Table 5: Box-only | No mask"
     # no target in the step or its job: the dataset's own (SPUR: the tree), compared with Table 11
-    assert spur["paper_rmse"]["mean"] == 0.0972 and "paper_best_epoch" not in spur
+    assert spur["paper_rmse"]["mean"] == 0.0972 and spur["paper_best_epoch"] is None
     md = t.markdown()
     assert "| dataset | variant | Masking | box mode |" in md
     assert "| TRUNK | box_only | No mask | none | all | 2 | 0.4400 ± — | 0.4490 ± 0.0040 | -0.0090 |" in md

@@ -105,6 +105,10 @@ class Table:
             for r in self.rows:
                 del r["paper_row"]
             return
+        for r in self.rows:  # a row without a counterpart: null in the JSON, empty in the CSV, — in the tables
+            for k in self.compared:
+                r.setdefault(f"paper_{k}", None)
+                r.setdefault(f"diff_{k}", None)
         cols = []
         for title, k in self.columns:
             cols.append((title, k))
