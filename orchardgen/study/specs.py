@@ -150,7 +150,7 @@ def _init_weights(init: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------- the paper's cells
-# Each table's mapping: which of the paper's cells (studies' paper_values.csv: table, row label, column) is the
+# Each table's mapping: which of the paper's cells (paper_values.csv: table, row label, column) is the
 # counterpart of which of our numbers (dataset, row keys, column). The paper's models, strategies, box modes and
 # compositions by the names the study gives them:
 
@@ -219,8 +219,8 @@ def refiner_cells(start: str | None, sources) -> dict[str, list[Cell]]:
           ("cnn", "rgbd", "raw", "RGB + D | Raw PRO"), ("cnn", "rgbd", "ft", "RGB + D | DA2-ft")]
     inputs = [(f"{ENCODERS[m][0]} | {label}", {"model": m, "inputs": i, **on, **({"source": x} if k else {})})
               for m, i, k, label in r7 for x in (src[k] if k else [None])]
-    r8 = [("raw", "raw PRO", f, "pro") for f in ("on", "off")] + [("calibrated", "α, β", f, "pro")
-                                                                  for f in ("on", "off")] + [("ft", "—", "off", "DA2-ft")]
+    r8 = [(k, calib, f, "pro") for k, calib in (("raw", "raw PRO"), ("calibrated", "α, β")) for f in ("on", "off")]
+    r8.append(("ft", "—", "off", "DA2-ft"))
     fusion = [(f"{ENCODERS[m][1]} | {c} | {f} | {dep}", {"model": m, "inputs": "rgbd", "pairs": 1, "fusion": f,
                                                           "source": x})
               for m in ENCODERS for k, c, f, dep in r8 for x in src[k]]
