@@ -284,7 +284,11 @@ def specs(rec, steps) -> list[Spec]:
              ("invalid px", "invalid", lambda r: sum(d.best.val_invalid_pixels for d in r.docs))],
             weights=w, not_pretrained=np_,
             notes=[note, "RMSE per image then averaged (the headline); pooled in its own column; "
-                   "invalid pixels scored at the 1 mm floor", _models_note()], cells=calibration_cells()))
+                   "invalid pixels scored at the 1 mm floor",
+                   "uncalibrated RMSE only for metric sets: a relative or disparity set has no metres before its"
+                   " α, β fit, so its uncalibrated cell is empty (the paper gives Uncal. values for DA3 Relative"
+                   " and PRO without saying how their unitless output was put in metres)", _models_note()],
+            cells=calibration_cells()))
 
     evs = [s for s in _sets(steps, "eval") if s.meta.get("set", "").endswith("_cal") or "_cal_s" in s.meta.get("set", "")]
     if evs:
