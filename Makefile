@@ -44,20 +44,20 @@ TRAIN_CONFIG ?= configs/train_default.toml
 # frames and print validation metrics per mask. Rerunning resumes (and stops at once when finished).
 train: setup-train
 	@test -f $(DATA)/dataset.json || $(MAKE) dataset DATA=$(DATA)
-	$(VENV)/bin/orchardgen train --data $(DATA) --config $(TRAIN_CONFIG) --out $(RUN) \
+	$(VENV)/bin/orchardgen da2 train $(DATA) --config $(TRAIN_CONFIG) --out $(RUN) \
 		$(if $(WEIGHTS),--weights $(WEIGHTS),--init tiny) $(if $(wildcard $(RUN)/latest),--resume,)
-	$(VENV)/bin/orchardgen predict --data $(DATA) --run $(RUN) --name $(notdir $(RUN)) --split val
-	@for m in trunk tree spur; do $(VENV)/bin/orchardgen eval $(DATA) --pred $(notdir $(RUN)) --mask $$m --no-plots \
+	$(VENV)/bin/orchardgen da2 predict $(DATA) --run $(RUN) --name $(notdir $(RUN)) --split val
+	@for m in trunk tree spur; do $(VENV)/bin/orchardgen predictions eval $(DATA) --pred $(notdir $(RUN)) --mask $$m --no-plots \
 		--out $(RUN)/eval_val_$$m.json || exit 1; done
 
 OUT ?= runs/study
 STUDY ?= studies/small.toml
 
-# The study (orchardgen study): predictions, calibration sweep, box anchors, fine-tuning per box-loss mode and
+# The study (orchardgen study run): predictions, calibration sweep, box anchors, fine-tuning per box-loss mode and
 # composition, refiner grid, tables and OUT/report.html. Default: the small study on the bundled trees (tiny
 # random models, 2 seeds); STUDY=studies/paper.toml WEIGHTS=dir for a real one. Rerunning skips verified steps.
 study: setup-train
-	$(VENV)/bin/orchardgen study $(STUDY) --out $(OUT) $(if $(WEIGHTS),--weights $(WEIGHTS),)
+	$(VENV)/bin/orchardgen study run $(STUDY) --out $(OUT) $(if $(WEIGHTS),--weights $(WEIGHTS),)
 	@echo "tables: $(OUT)/tables, report: $(OUT)/report.html"
 
 # pyflakes (pinned in the test extra) over the package, the tests and the benches; no warnings allowed.

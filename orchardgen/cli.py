@@ -14,6 +14,7 @@ import traceback
 import click
 
 from orchardgen import __version__
+from orchardgen.commands import Group
 from orchardgen.errors import InputError
 from orchardgen.vocab import EXIT_INPUT
 
@@ -38,7 +39,7 @@ def _param_hint(exc: click.BadParameter, ctx) -> str:
     return "argument"
 
 
-class _Group(click.Group):
+class _Group(Group):
     """The one CLI boundary: bad input of any kind becomes ``orchardgen: error: <file or option>: <what>``,
     exit status 2. :class:`InputError`, click's bad parameter values, and (through
     :func:`orchardgen.errors.describe`) file-system refusals, damaged files and absent devices; with ``-v``
@@ -86,7 +87,13 @@ class _EchoHandler(logging.Handler):
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for debug); also the traceback behind an error message.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
 def cli(verbose: int, quiet: bool) -> None:
-    """Synthetic metric-depth training data from cylinder models of dormant apple trees."""
+    """Synthetic metric-depth training data from cylinder models of dormant apple trees.
+
+    \b
+    The grammar is `orchardgen NOUN VERB [DATA] [options]`: a group (below), then what to do.
+    A command that reads a dataset takes its directory first (DATA). Torch stages take
+    --device (auto|cpu|cuda|cuda:N|mps); Blender renders take --render-device.
+    `orchardgen NOUN --help` lists a group's commands."""
     click.get_current_context().meta["orchardgen.verbose"] = verbose
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     root = logging.getLogger("orchardgen")
@@ -97,28 +104,13 @@ def cli(verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from orchardgen.commands import calib, dataset, infer, refine, render, train, trees
+    """The groups in the order of the pipeline: trees → scenes → datasets → prediction sets → calibration →
+    the learners → the study; the cluster last."""
+    from orchardgen.commands import calib, da2, dataset, refine, render, selfsup, study, submit, trees
 
-    cli.add_command(trees.group)
-    cli.add_command(render.render)
-    cli.add_command(render.devices_cmd)
-    cli.add_command(dataset.group)
-    cli.add_command(calib.predictions_group)
-    cli.add_command(calib.calibrate_group)
-    cli.add_command(calib.anchor_group)
-    cli.add_command(calib.eval_cmd)
-    cli.add_command(infer.tile_cmd)
-    cli.add_command(infer.predict_cmd)
-    cli.add_command(train.train_cmd)
-    cli.add_command(refine.group)
-    from orchardgen.commands import selfsup
-    cli.add_command(selfsup.group)
-    from orchardgen.commands import study
-    cli.add_command(study.study_cmd)
-    from orchardgen.commands import sensors
-    dataset.group.add_command(sensors.sensors_cmd)
-    from orchardgen.commands import submit
-    cli.add_command(submit.submit_cmd)
+    for g in (trees.group, render.group, dataset.group, calib.predictions_group, calib.calibrate_group, da2.group,
+              refine.group, selfsup.group, study.group, submit.group):
+        cli.add_command(g)
 
 
 _register()

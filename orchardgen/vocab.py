@@ -66,13 +66,11 @@ PIXEL_MAP_NAMES = tuple(m.name for m in PIXEL_MAPS)
 
 # ------------------------------------------------------------------------------------------------ devices
 
-#: Cycles GPU device types, in the order ``--device auto`` tries them (then the CPU).
+#: Cycles GPU device types, in the order ``--render-device auto`` tries them (then the CPU).
 CYCLES_GPU_TYPES = ("OPTIX", "CUDA", "HIP")
-#: Render ``--device`` choices (Cycles).
+#: ``--render-device`` choices (Cycles).
 RENDER_GPU_DEVICES = tuple(t.lower() for t in CYCLES_GPU_TYPES)
 RENDER_DEVICES = ("auto", "cpu", *RENDER_GPU_DEVICES)
-#: Torch ``--device`` choices of the learners that offer ``auto`` (CUDA when available, else the CPU).
-TORCH_DEVICES = ("auto", "cpu", "cuda")
 
 # ------------------------------------------------------------------------------------------------- images
 

@@ -322,7 +322,7 @@ def test_kind_from_contents_not_file_name(tmp_path):
     assert torch.equal(m.state_dict()["head.conv3.weight"], sd["depth_head.scratch.output_conv2.2.weight"])
     m, info = build_model(str(named_metric), checkpoint_kind="relative")
     assert info["loaded"].startswith("encoder only") and m.config.depth_estimation_type == "metric"
-    with checkpoint_kind("metric"):  # what `orchardgen train --checkpoint-kind metric` sets
+    with checkpoint_kind("metric"):  # what `orchardgen da2 train --checkpoint-kind metric` sets
         assert build_model(str(named_metric))[1]["loaded"] == "all"
     assert build_model(str(named_metric))[1]["checkpoint_kind"] == "unknown"
     # The official metric training script's checkpoint (DDP prefix, optimizer, epoch) is metric.

@@ -127,7 +127,7 @@ def test_relative_and_disparity_sets_are_refused_without_a_calibration(kind):
     msg = str(exc.value)
     assert "\n" not in msg
     assert msg == (f"--pred: rel: holds {kind} depth, not metres; the refiners take metric depth: give --calib with a"
-                   " calibration fit on it, or a calibrated set (orchardgen calibrate apply)")
+                   " calibration fit on it, or a calibrated set (orchardgen predictions calibrate)")
     check_input_kind(_PS(kind), {"alpha": 1.0, "beta": 0.0, "space": "inverse", "kind": kind})  # converted: taken
     with pytest.raises(InputError, match="--calib: fit on metric predictions, but --pred rel holds"):
         check_input_kind(_PS(kind), {"alpha": 1.0, "beta": 0.0, "space": "depth"})
@@ -159,7 +159,7 @@ def test_refine_train_refuses_a_relative_set_in_one_line(ref, tmp_path, cli):
         errors = [line for line in res.stderr.splitlines() if line.startswith("orchardgen: error:")]
         assert errors == [f"orchardgen: error: --pred: {name}: holds relative depth, not metres; the refiners take"
                           " metric depth: give --calib with a calibration fit on it, or a calibrated set"
-                          " (orchardgen calibrate apply)"]
+                          " (orchardgen predictions calibrate)"]
         assert res.stderr.endswith(errors[0] + "\n")  # the last line (after the refiner's size line), no traceback
         assert not out.exists()  # nothing half-written
         with pytest.raises(InputError, match="holds relative depth"):

@@ -1,4 +1,4 @@
-"""`orchardgen render` as a user runs it: determinism, seeds, box sets, stereo, previews, bad input."""
+"""`orchardgen scene render` as a user runs it: determinism, seeds, box sets, stereo, previews, bad input."""
 
 import json
 

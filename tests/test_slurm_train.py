@@ -1,4 +1,4 @@
-"""A learner submitted with ``orchardgen submit`` (the one way for train, refine train and selfsup train): on
+"""A learner submitted with ``orchardgen cluster submit`` (the one way for train, refine train and selfsup train): on
 ``scancel --signal=TERM`` it saves latest/, exits 75, its job is requeued, and the requeued job resumes with
 --resume to the weights of an uninterrupted local run, bit for bit."""
 

@@ -1,4 +1,4 @@
-"""orchardgen study: a two-seed micro study on the tiny dataset, its tables checked against the per-run JSONs,
+"""orchardgen study run: a two-seed micro study on the tiny dataset, its tables checked against the per-run JSONs,
 and a SIGKILLed study that reruns without redoing its verified steps."""
 
 import json

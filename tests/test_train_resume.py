@@ -1,4 +1,4 @@
-"""`orchardgen train` survives a killed job: latest/ every N steps, SIGKILL or SIGTERM then --resume gives the
+"""`orchardgen da2 train` survives a killed job: latest/ every N steps, SIGKILL or SIGTERM then --resume gives the
 uninterrupted run's weights bit for bit; resume skips consumed rows without decoding; selection on RMSE."""
 
 import json

@@ -1,4 +1,5 @@
-"""``orchardgen predictions``, ``calibrate``, ``anchor`` and ``eval``: the calibration study."""
+"""``orchardgen predictions`` (every producer of a prediction set, and ``eval``) and ``calibrate`` (``sweep``,
+``fit``, ``anchors``): the calibration study."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ from pathlib import Path
 
 import click
 
-from orchardgen.commands.sensors import sensor_options
-from orchardgen.commands.types import FiniteFloat, count, split_options
+from orchardgen.commands import group as command_group
+from orchardgen.commands.types import FiniteFloat, data_argument, jobs_option, split_options
 from orchardgen.documents.parts import MAX_EROSION, mask_names
 
 log = logging.getLogger("orchardgen.calib")
@@ -46,13 +47,8 @@ def scoring_options(f):
 
 # ---------------------------------------------------------------------------------------- predictions
 
-@click.group("predictions")
-def predictions_group() -> None:
-    """Prediction sets of any depth model, stored beside a dataset (DATA/predictions/NAME/)."""
-
-
-@predictions_group.command("import")
-@click.argument("data")
+@click.command("import")
+@data_argument
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--from", "from_dir", required=True, help="Folder with one prediction file per frame.")
 @click.option("--pattern", default="{frame_id}.npy", show_default=True,
@@ -75,19 +71,8 @@ def import_cmd(data, name, from_dir, pattern, kind, scale, key, focal_divisor) -
                f" file, {len(doc['extra'])} files without a dataset frame")
 
 
-@predictions_group.command("from-sensor")
-@click.argument("data")
-@click.option("--name", required=True, help="Name of the new prediction set.")
-@sensor_options
-def from_sensor_cmd(data, name, sensor, params, split, camera_sets, seed) -> None:
-    """A stereo or ToF camera's depth of the frames (as `orchardgen dataset sensors`); NaN = no measurement."""
-    from orchardgen.commands.sensors import run
-
-    run(data, sensor, name, params, split, camera_sets, seed)
-
-
-@predictions_group.command("list")
-@click.argument("data")
+@click.command("list")
+@data_argument
 def list_cmd(data) -> None:
     """Prediction sets of a dataset."""
     from orchardgen.depth.predictions import list_sets
@@ -98,23 +83,18 @@ def list_cmd(data) -> None:
 
 # ---------------------------------------------------------------------------------------- calibrate
 
-@click.group("calibrate")
-def calibrate_group() -> None:
-    """Streaming least-squares calibration D_gt ≈ α·D_pred + β (or in inverse depth)."""
-
-
-@calibrate_group.command("fit")
-@click.argument("data")
+@click.command("fit")
+@data_argument
 @click.option("--pred", required=True, help="Prediction set name.")
 @click.option("--mask", type=MASKS, default="trunk", show_default=True)
 @click.option("--space", type=click.Choice(["depth", "inverse"]), default="depth", show_default=True)
 @preprocessing_options
 @scoring_options
-@click.option("--best", "best_path", help="best.json of a calibrate sweep: fit with its space and preprocessing"
+@click.option("--best", "best_path", help="best.json of `calibrate sweep`: fit with its space and preprocessing"
                                           " (in place of --space, --winsor, --erosion, --min-gt-std).")
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=count(1, 1024), default=1, show_default=True, help="Processes reducing shards.")
+@jobs_option("each reduces a share of the shards")
 @split_options("calib.json (split_draw)")
 @click.option("--out", required=True, help="calib.json to write.")
 def fit_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, train_split,
@@ -159,9 +139,9 @@ def _invalid(d: dict, prefix: str, floor: float) -> str:
             f" pixels ({100 * d[prefix + '_invalid_fraction']:.3g} %) scored at the {1000 * floor:g} mm floor")
 
 
-@calibrate_group.command("apply")
-@click.argument("data")
-@click.option("--calib", "calib_path", required=True, help="calib.json from calibrate fit.")
+@click.command("calibrate")
+@data_argument
+@click.option("--calib", "calib_path", required=True, help="calib.json from `calibrate fit`.")
 @click.option("--pred", required=True, help="Prediction set to calibrate.")
 @click.option("--name", required=True, help="Name of the new (metric) prediction set.")
 @click.option("--granularity", type=click.Choice(["global", "per_shot"]), default="global", show_default=True)
@@ -178,8 +158,8 @@ def apply_cmd(data, calib_path, pred, name, granularity, force) -> None:
                " (stored as NaN; eval scores them at its floor)")
 
 
-@calibrate_group.command("sweep")
-@click.argument("data")
+@click.command("sweep")
+@data_argument
 @click.option("--pred", required=True)
 @click.option("--mask", type=MASKS, default="trunk", show_default=True)
 @click.option("--winsor", "winsors", default="0,100;1,99;2,98;3,97;5,95;10,90", show_default=True)
@@ -189,7 +169,7 @@ def apply_cmd(data, calib_path, pred, name, granularity, force) -> None:
 @scoring_options
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
+@jobs_option("each reduces a share of the shards")
 @split_options("best.json (split_draw)")
 @click.option("--out", required=True, help="Output directory: sweep.csv, best.json, summary.txt.")
 def sweep_cmd(data, pred, mask, winsors, erosions, stds, spaces, floor, depth_kind, train_split, val_split, jobs,
@@ -207,21 +187,14 @@ def sweep_cmd(data, pred, mask, winsors, erosions, stds, spaces, floor, depth_ki
     click.echo(f"wrote {o / 'sweep.csv'} ({n} configurations), {o / 'best.json'}, {o / 'summary.txt'}")
 
 
-# ---------------------------------------------------------------------------------------- anchor
-
-@click.group("anchor")
-def anchor_group() -> None:
-    """Box-anchor calibration strategies (paper §2.4)."""
-
-
-@anchor_group.command("sweep")
-@click.argument("data")
+@click.command("anchors")
+@data_argument
 @click.option("--pred", required=True)
 @click.option("--mask", type=MASKS, default=None, help="Mask to fit and score on  [default: the --best sweep's, else trunk]")
 @click.option("--space", type=click.Choice(["depth", "inverse"]), default="depth", show_default=True)
 @preprocessing_options
 @scoring_options
-@click.option("--best", "best_path", help="best.json of a calibrate sweep: use its configuration and mask (its"
+@click.option("--best", "best_path", help="best.json of `calibrate sweep`: use its configuration and mask (its"
                                           " provenance checked).")
 @click.option("--force", is_flag=True, help="Use --best even if it was made from another dataset or prediction set.")
 @click.option("--box-depth", type=click.Choice(["gt", "geometry"]), default="gt", show_default=True,
@@ -231,10 +204,10 @@ def anchor_group() -> None:
               " position ranges too (cam[0:4]).")
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
-@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
+@jobs_option("each reduces a share of the shards")
 @split_options("the output JSON (split_draw)")
 @click.option("--out", required=True, help="Output JSON; a Table-3-like summary goes beside it (.txt).")
-def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, force, box_depth,
+def anchors_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, depth_kind, best_path, force, box_depth,
                lambdas, camera_sets, train_split, val_split, jobs, split_seed, split_trees, val_fraction, out) -> None:
     """Base, fix β, fix α, per-shot α and the λ-merged sweep, scored on validation trunk pixels."""
     from orchardgen.calib import run
@@ -250,7 +223,7 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
 # ---------------------------------------------------------------------------------------- eval
 
 @click.command("eval")
-@click.argument("data")
+@data_argument
 @click.option("--pred", required=True, help="A metric prediction set.")
 @click.option("--against", help="A second metric set: both are scored on the frames they share only.")
 @click.option("--mask", type=MASKS, default="trunk", show_default=True)
@@ -258,7 +231,7 @@ def anchor_cmd(data, pred, mask, space, winsor, erosion, min_gt_std, floor, dept
               help="GT depth range MIN MAX (m).")
 @scoring_options
 @click.option("--split", default="val", show_default=True)
-@click.option("--jobs", type=count(1, 1024), default=1, show_default=True)
+@jobs_option("each reduces a share of the shards")
 @split_options("the output JSON (split_draw); --split is then train or val")
 @click.option("--out", help="JSON to write (default DATA/predictions/PRED/eval_<split>_<mask>.json, with --split-seed"
                             " eval_<split>_s<SEED>_<mask>.json, with --against ..._vs_<AGAINST>.json); plots beside"
@@ -276,3 +249,34 @@ def eval_cmd(data, pred, against, mask, depth_range, floor, depth_kind, split, j
     rep, text, path = job.run()
     click.echo(text, nl=False)
     click.echo(f"wrote {path}" + (f" and {', '.join(rep.plots)}" if plots else ""))
+
+
+# ---------------------------------------------------------------------------------------- the groups
+
+@command_group("predictions")
+def predictions_group() -> None:
+    """Make, calibrate and score prediction sets.
+
+    Prediction sets live beside a dataset (DATA/predictions/NAME/): infer and tile run a model, import
+    reads other models' files, sensor simulates a stereo or ToF camera, calibrate applies a calib.json,
+    eval scores a set against the ground truth."""
+
+
+@command_group("calibrate")
+def calibrate_group() -> None:
+    """Calibration D_gt ≈ α·D_pred + β: sweep, fit, anchors.
+
+    Streaming least squares (or in inverse depth) of a prediction set against the ground truth;
+    `predictions calibrate` applies the calib.json that `calibrate fit` writes."""
+
+
+def _assemble() -> None:
+    from orchardgen.commands import infer, sensors
+
+    for cmd in (list_cmd, infer.infer_cmd, infer.tile_cmd, import_cmd, sensors.sensor_cmd, apply_cmd, eval_cmd):
+        predictions_group.add_command(cmd)
+    for cmd in (sweep_cmd, fit_cmd, anchors_cmd):
+        calibrate_group.add_command(cmd)
+
+
+_assemble()

@@ -1,4 +1,4 @@
-"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, export, view."""
+"""``orchardgen dataset``: plan, build, submit, status, finalize, validate, info, preview, view, export, rectify."""
 
 from __future__ import annotations
 
@@ -11,17 +11,21 @@ from pathlib import Path
 import click
 
 from orchardgen import ids
-from orchardgen.commands.types import FiniteFloat, count
+from orchardgen.commands import group as command_group
+from orchardgen.commands.types import FiniteFloat, count, data_argument, jobs_option, render_device_option
 from orchardgen.cluster.options import resource_options
 from orchardgen.errors import InputError
-from orchardgen.vocab import EXIT_FAILED, RENDER_DEVICES
+from orchardgen.vocab import EXIT_FAILED
 
 log = logging.getLogger("orchardgen.dataset")
 
 
-@click.group("dataset")
+@command_group("dataset")
 def group() -> None:
-    """Tree-split Parquet datasets: plan and build (locally or as a SLURM array), then check and read."""
+    """Plan, build, check, read and export datasets.
+
+    Tree-split Parquet datasets: plan and build (locally or as a SLURM array), then check and read.
+    Every command but plan, build and submit takes the dataset directory DATA first."""
 
 
 def _estimate(plan: dict, data_dir: Path) -> dict:
@@ -96,18 +100,16 @@ def _default_task_index(task_index):
 @click.option("--task-index", type=count(0, 10 ** 7), help="This array task (default $SLURM_ARRAY_TASK_ID, else 0).")
 @click.option("--num-tasks", type=count(1, 10 ** 7), default=1, show_default=True,
               help="Array size: task i runs planned tasks i, i+N, i+2N, …")
-@click.option("--jobs", "jobs_n", type=count(1, 1024), default=1, show_default=True,
-              help="Local render processes at once (threads are shared between them).")
+@jobs_option("local render processes at once; the CPU threads are shared between them")
 @click.option("--retry-failed", is_flag=True, help="Also rerun tasks that failed before.")
-@click.option("--device", type=click.Choice(RENDER_DEVICES),
-              help="Cycles device (default: the scene recipe's).")
+@render_device_option("Cycles device (default: the scene recipe's).")
 @click.option("--gpu-mode", type=click.Choice(["per-task", "all"]), default="per-task", show_default=True,
               help="With several GPUs: one GPU per local job (CUDA_VISIBLE_DEVICES), or all GPUs for each job.")
 @click.option("--trees", "trees_dir", type=click.Path(), help=_TREES_HELP)
 @click.option("--tasks-per-process", "tasks_per_process", default="auto", show_default=True, metavar="N|auto",
               help="Tasks one render process runs in sequence (Blender reset between them), saving the process"
                    " start and bpy import of the others; auto: 32 for small tasks (GT-only or short), else 1.")
-def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, gpu_mode, trees_dir,
+def build_cmd(recipe, out, task_index, num_tasks, jobs, retry_failed, render_device, gpu_mode, trees_dir,
               tasks_per_process) -> None:
     """Render this array task's share of the plan into shards; resumes; finalizes when all is done. On SIGTERM
     (SLURM's warning before a kill, scancel --signal=TERM) it ends the frame it renders and exits with status 75:
@@ -117,8 +119,8 @@ def build_cmd(recipe, out, task_index, num_tasks, jobs_n, retry_failed, device, 
     idx = _default_task_index(task_index)
     if idx >= num_tasks:
         raise InputError(f"--task-index: must be in 0..{num_tasks - 1}, got {idx}")
-    r = build(recipe, out, task_index=idx, num_tasks=num_tasks, jobs_n=jobs_n, retry_failed=retry_failed,
-              device=device, gpu_mode=gpu_mode, trees_dir=trees_dir, tasks_per_process=tasks_per_process)
+    r = build(recipe, out, task_index=idx, num_tasks=num_tasks, jobs_n=jobs, retry_failed=retry_failed,
+              device=render_device, gpu_mode=gpu_mode, trees_dir=trees_dir, tasks_per_process=tasks_per_process)
     click.echo(f"array task {idx}/{num_tasks}: {r['selected']} tasks: {r['skipped']} already done, {r['ran']} rendered,"
                f" {r['failed']} failed" + (f", {r['failed_before']} failed before (use --retry-failed)"
                                            if r["failed_before"] else "")
@@ -249,7 +251,7 @@ def jobs_summary(jobs: list[dict]) -> dict:
 
 
 @group.command("status")
-@click.argument("data")
+@data_argument
 @click.option("--full", is_flag=True, help="Also check every shard's sha256.")
 @click.option("--json", "as_json", is_flag=True)
 def status_cmd(data, full, as_json) -> None:
@@ -267,7 +269,7 @@ def status_cmd(data, full, as_json) -> None:
 
 
 @group.command("finalize")
-@click.argument("data")
+@data_argument
 @click.option("--full", is_flag=True, help="Read every row of every shard (stamps of earlier checks ignored).")
 def finalize_cmd(data, full) -> None:
     """Write DATA/dataset.json from the plan and the shards' sidecars (every task must be done), after every
@@ -286,7 +288,7 @@ def finalize_cmd(data, full) -> None:
 
 
 @group.command("validate")
-@click.argument("data")
+@data_argument
 @click.option("--sample-every", type=count(1, 10 ** 9), default=1, show_default=True,
               help="Check the decoded content of every k-th frame (files and checksums are always checked).")
 def validate_cmd(data, sample_every) -> None:
@@ -303,7 +305,7 @@ def validate_cmd(data, sample_every) -> None:
 
 
 @group.command("info")
-@click.argument("data")
+@data_argument
 @click.option("--json", "as_json", is_flag=True)
 def info_cmd(data, as_json) -> None:
     """Frames by split, tree, camera set and material; bytes on disk."""
@@ -332,7 +334,7 @@ def info_cmd(data, as_json) -> None:
 
 
 @group.command("preview")
-@click.argument("data")
+@data_argument
 @click.option("--out", required=True, help="Directory for the panels and index.html.")
 @click.option("--per-shard", type=count(1, 10000), default=2, show_default=True,
               help="Frames per shard to show.")
@@ -346,7 +348,7 @@ def preview_cmd(data, out, per_shard) -> None:
 
 
 @group.command("export")
-@click.argument("data")
+@data_argument
 @click.option("--out", required=True, help="New (or empty) folder for the export; written beside it, then renamed.")
 @click.option("--split", help="Only this split (validation = val).")
 @click.option("--tree")
@@ -377,7 +379,7 @@ def export_cmd(data, out, split, tree, camera_set, fmt, depth_format) -> None:
 
 
 @group.command("rectify")
-@click.argument("data")
+@data_argument
 @click.option("--out", required=True, help="Directory for the pinhole views (per-frame files).")
 @click.option("--fov-deg", type=FiniteFloat(lo=1, hi=179), default=90.0, show_default=True, help="Horizontal field of view.")
 @click.option("--width", type=click.IntRange(min=8, max=16384), help="Output width (default: the fisheye's).")
@@ -393,7 +395,7 @@ def rectify_cmd(data, out, fov_deg, width, height, split) -> None:
 
 
 @group.command("view")
-@click.argument("data")
+@data_argument
 @click.option("--out", required=True, help="The Rerun recording to write (OUT.rrd).")
 @click.option("--split", help="Only this split (validation = val).")
 @click.option("--tree")

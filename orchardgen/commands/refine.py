@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from orchardgen.commands.types import count, from_field, parse_size, split_options
+from orchardgen.commands import group as command_group
+from orchardgen.commands.types import count, data_argument, from_field, parse_size, split_options
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.refine.config import RefineConfig
@@ -14,9 +15,11 @@ SCORE_AT_HELP = ("working: at the working size against nearest-resized ground tr
                  " at the frame's resolution, the refined map upsampled by nearest neighbour.")
 
 
-@click.group("refine")
+@command_group("refine")
 def group() -> None:
-    """Refine a prediction set with stereo / multi-view groups (shared-CNN U-Net or frozen-DINOv2 RGB-D)."""
+    """Multi-view refiners: train, predict, sweep.
+
+    Refine a prediction set with stereo / multi-view groups (shared-CNN U-Net or frozen-DINOv2 RGB-D)."""
 
 
 def _default(name: str) -> str:
@@ -46,7 +49,7 @@ CONFIG_HELP = "A refiner configuration (configs/refine_default.toml documents ev
 
 
 @group.command("train")
-@click.option("--data", required=True)
+@data_argument
 @click.option("--pred", required=True, help="Input depth: a (metric) prediction set.")
 @click.option("--out", required=True, help="Run directory.")
 @click.option("--config", "config_path", help=CONFIG_HELP)
@@ -120,8 +123,8 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
 
 
 @group.command("predict")
+@data_argument
 @click.option("--run", "run_dir", required=True)
-@click.option("--data", required=True)
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--split", help="Only this split.")
 @click.option("--score-at", type=click.Choice(choices_of(RefineConfig, "score_at")),
@@ -132,7 +135,7 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
 def predict_cmd(run_dir, data, name, split, score_at, force, split_seed, split_trees, val_fraction) -> None:
     """Refined depth of every view that has a stereo group, as a prediction set (for eval), at the frames'
     size (nearest upsampling); reports each split's RMSE on the run's target mask (--score-at). A run
-    trained with --calib applies it again, its provenance checked against --data."""
+    trained with --calib applies it again, its provenance checked against DATA."""
     from orchardgen.refine.train import predict, run_config
 
     cfg = run_config(run_dir)
@@ -160,7 +163,7 @@ def _list(text, cast, what):
 
 
 @group.command("sweep")
-@click.option("--data", required=True)
+@data_argument
 @click.option("--pred", required=True)
 @click.option("--out", required=True, help="Directory for runs, sweep.csv, sweep.json and table.md.")
 @click.option("--config", "config_path", help=CONFIG_HELP + " The grid's axes replace its values.")
@@ -179,8 +182,8 @@ def _list(text, cast, what):
 @click.option("--calib", help="calib.json (calibrate fit) applied to every run's input depth; its provenance is"
               " checked.")
 @click.option("--force", is_flag=True, help="Use a --calib made from another dataset or prediction set (warning).")
-@click.option("--mask", type=click.Choice(choices_of(RefineConfig, "target")),
-              help="Training target and scored mask. " + _default("target"))
+@click.option("--target", type=click.Choice(choices_of(RefineConfig, "target")),
+              help="Training target and scored mask (as refine train --target). " + _default("target"))
 @click.option("--score-at", type=click.Choice(choices_of(RefineConfig, "score_at")),
               help=SCORE_AT_HELP + " " + _default("score_at"))
 @click.option("--resume", is_flag=True, help="Continue a killed sweep: runs with a latest/ resume, finished ones"
@@ -188,7 +191,7 @@ def _list(text, cast, what):
 @click.option("--overwrite", is_flag=True, help="Replace the sweep's runs.")
 @split_options("every run and sweep.json's rows (split_draw)")
 def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions, seeds, epochs, patience, lr, size,
-              dino, calib, force, mask, score_at, resume, overwrite, split_seed, split_trees, val_fraction) -> None:
+              dino, calib, force, target, score_at, resume, overwrite, split_seed, split_trees, val_fraction) -> None:
     """The ablation grid over seeds: validation RMSE per view and pooled per configuration (like the paper's
     Table 15). --arch, --lr, --epochs, --patience, --size, --dino and --calib reach every run (its
     run_config.json); a grid with a DINOv2 refiner on the tiny random encoder says NOT PRETRAINED in its table.
@@ -204,7 +207,7 @@ def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions
     base = override(_config(config_path, pred, calib), {
         "arch": ("--arch", arch), "epochs": ("--epochs", epochs), "patience": ("--patience", patience),
         "lr": ("--lr", lr), "width": ("--size", w), "height": ("--size", h), "dino": ("--dino", dino),
-        "target": ("--mask", mask), "score_at": ("--score-at", score_at)})
+        "target": ("--target", target), "score_at": ("--score-at", score_at)})
     if base.calibration() is not None:  # checked before any run is trained or removed
         from orchardgen.depth.provenance import check_provenance
 

@@ -1,4 +1,5 @@
-"""``orchardgen render``: one tree through a scene recipe → frames (RGB, depth, labels, JSON)."""
+"""``orchardgen scene``: ``render`` one tree through a scene recipe → frames (RGB, depth, labels, JSON);
+``devices``: what Cycles can render on."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from pathlib import Path
 
 import click
 
+from orchardgen.commands import group as command_group
+from orchardgen.commands.types import render_device_option
 from orchardgen.errors import InputError
-from orchardgen.vocab import RENDER_DEVICES
 
 log = logging.getLogger("orchardgen.render")
 
@@ -26,7 +28,14 @@ def parse_resolution(value: str | None):
     return (w, h)
 
 
-@click.command("render")
+@command_group("scene")
+def group() -> None:
+    """Render one tree with a scene recipe; list devices.
+
+    Blender (Cycles) in a fresh worker process; --render-device picks the Cycles device."""
+
+
+@group.command("render")
 @click.option("--recipe", required=True, help="Scene recipe (blender_scenes/*.toml).")
 @click.option("--tree", "tree_path", required=True, help="Tree model (orchardgen.tree/1 JSON).")
 @click.option("--out", required=True, help="Output directory for the frames.")
@@ -37,12 +46,11 @@ def parse_resolution(value: str | None):
 @click.option("--material", help="Bark material (default: the recipe's).")
 @click.option("--texture-dir", type=click.Path(), help="Your own bark images (colour + normal map) instead.")
 @click.option("--denoise", type=click.Choice(["none", "oidn"]), help="Denoiser (default: the recipe's).")
-@click.option("--device", type=click.Choice(RENDER_DEVICES),
-              help="Cycles device (default: the recipe's; auto = OptiX, then CUDA, then HIP, then CPU).")
+@render_device_option("Cycles device (default: the recipe's; auto = OptiX, then CUDA, then HIP, then CPU).")
 @click.option("--gt-only", is_flag=True, help="Depth and labels only: 1 sample, no denoising, no bounces.")
 @click.option("--preview", is_flag=True, help="Also write a contact sheet per frame (<frame_id>.preview.png).")
-def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, material, texture_dir, denoise, device,
-           gt_only, preview) -> None:
+def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, material, texture_dir, denoise,
+           render_device, gt_only, preview) -> None:
     """Render a tree with a scene recipe: RGB, planar metric depth, labels, K and pose per camera."""
     from orchardgen.scene import job as jobs
     from orchardgen.scene import recipe as recipes
@@ -60,7 +68,7 @@ def render(recipe, tree_path, out, camera_sets, resolution, samples, seed, mater
         raise InputError(f"--out: {out} exists and is not a directory")
     built = [jobs.build(rec, tree, tree_path, cs, out_dir=out_dir, seed=seed,
                         samples=samples or rec.render.samples, gt_only=gt_only, material=material,
-                        texture_dir=texture_dir, denoise=denoise, device=device) for cs in sets]
+                        texture_dir=texture_dir, denoise=denoise, device=render_device) for cs in sets]
     total = sum(len(j.frames) for j in built)
     existed = out_dir.exists()
     try:
@@ -92,7 +100,7 @@ def _render_jobs(sets, built, tree, out_dir, total, preview) -> None:
                                     f.get("part_ids"), f.get("parts"))
 
 
-@click.command("devices")
+@group.command("devices")
 def devices_cmd() -> None:
     """The render devices Cycles reports on this machine (in a fresh Blender process)."""
     from orchardgen.scene.run import list_devices
@@ -103,4 +111,4 @@ def devices_cmd() -> None:
     auto = pick("auto", found)
     for t, names in found.items():
         click.echo(f"{t:6s} {len(names)}: {', '.join(names)}")
-    click.echo(f"--device auto would use: {auto.lower()}")
+    click.echo(f"--render-device auto would use: {auto.lower()}")

@@ -6,17 +6,20 @@ from pathlib import Path
 
 import click
 
-from orchardgen.commands.types import count, from_field, parse_size
+from orchardgen.commands import group as command_group
+from orchardgen.commands.types import count, data_argument, from_field, parse_size, torch_device, torch_device_option
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.selfsup.config import SelfsupConfig
-from orchardgen.vocab import EXIT_RESUMABLE, TORCH_DEVICES
+from orchardgen.vocab import EXIT_RESUMABLE
 
 
 
-@click.group("selfsup")
+@command_group("selfsup")
 def group() -> None:
-    """Self-supervised depth from sequences: train on photometric consistency, predict a prediction set."""
+    """Self-supervised depth: train, predict.
+
+    Depth from image sequences: train on photometric consistency, predict a prediction set."""
 
 
 def _default(name: str) -> str:
@@ -28,7 +31,7 @@ def _size(text):
 
 
 @group.command("train")
-@click.option("--data", required=True, help="Dataset directory (orchardgen dataset build).")
+@data_argument
 @click.option("--out", required=True, help="Run directory.")
 @click.option("--config", "config_path",
               help="A configuration (configs/selfsup_default.toml documents every key); options override it.")
@@ -45,7 +48,7 @@ def _size(text):
 @click.option("--seed", type=from_field(SelfsupConfig, "seed"), help=_default("seed"))
 @click.option("--resume", is_flag=True, help="Continue from RUN/latest (optimizer, schedule position, RNG).")
 @click.option("--max-steps", type=count(1), help="Stop after this many steps (with a latest checkpoint).")
-@click.option("--device", type=click.Choice(TORCH_DEVICES), default="auto", show_default=True)
+@torch_device_option
 def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, batch, lr, seed, resume, max_steps,
               device) -> None:
     """Train depth and pose networks by view synthesis (photometric loss with per-pixel minimum and auto-mask,
@@ -73,7 +76,7 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
 
     configs.check_dataset(cfg, dataset.open(data), config_path or "selfsup train")
 
-    s = train(data, cfg, out, resume=resume, max_steps=max_steps, device=device)
+    s = train(data, cfg, out, resume=resume, max_steps=max_steps, device=torch_device(device))
     f, i = s["record"]["final"], s["record"]["initial"]
     if f and i:
         key = "abs_rel" if cfg.poses == "gt" else "abs_rel_median"
@@ -91,13 +94,13 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
 
 
 @group.command("predict")
-@click.option("--data", required=True)
+@data_argument
 @click.option("--run", "run_dir", required=True, help="A selfsup training run.")
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--split", help="Only this split.")
 @click.option("--scale", type=click.Choice(["none", "median"]), default="none", show_default=True,
               help="median: each frame × median(GT)/median(prediction), the monocular protocol (reads the GT).")
-@click.option("--device", type=click.Choice(TORCH_DEVICES), default="auto", show_default=True)
+@torch_device_option
 def predict_cmd(data, run_dir, name, split, scale, device) -> None:
     """Depth of every frame as a metric prediction set (for eval); with predicted poses the set records the
     sequences' pose error (ATE/RPE) in its predictions.json."""
@@ -105,7 +108,7 @@ def predict_cmd(data, run_dir, name, split, scale, device) -> None:
     from orchardgen.selfsup.predict import predict
 
     manifest.load(data)
-    doc = predict(run_dir, data, name, split, scale, device)
+    doc = predict(run_dir, data, name, split, scale, torch_device(device))
     click.echo(f"wrote prediction set {name}: {doc['frames']} frames")
     p = doc.get("pose_error")
     if p:

@@ -1,13 +1,15 @@
-"""``orchardgen dataset sensors`` (and ``predictions from-sensor``): a stereo or time-of-flight camera's depth
-of a dataset's frames, as a metric prediction set."""
+"""``orchardgen predictions sensor``: a stereo or time-of-flight camera's depth of a dataset's frames, as a
+metric prediction set."""
 
 from __future__ import annotations
 
 import click
 
+from orchardgen.commands.types import data_argument
+
 
 def sensor_options(f):
-    """The options both commands share."""
+    """The sensor, its parameters, the frames it measures and its noise seed."""
     f = click.option("--seed", type=click.IntRange(0, 2 ** 63 - 1), default=0, show_default=True,
                      help="Noise seed (each frame's noise is drawn from it, the frame and the sensor's name).")(f)
     f = click.option("--camera-set", "camera_sets", multiple=True,
@@ -39,10 +41,10 @@ def run(data, sensor, name, params, split, camera_sets, seed) -> None:
                    f" {r['nearest_depth_m']:.3g} m), {r['pairs']} pairs")
 
 
-@click.command("sensors")
-@click.argument("data")
+@click.command("sensor")
+@data_argument
+@click.option("--name", default=None, help="Name of the new prediction set (default: the sensor's name).")
 @sensor_options
-@click.option("--name", default=None, help="Name of the prediction set (default: the sensor's name).")
-def sensors_cmd(data, sensor, params, split, camera_sets, seed, name) -> None:
+def sensor_cmd(data, name, sensor, params, split, camera_sets, seed) -> None:
     """What a stereo or ToF camera would have measured: DATA/predictions/NAME/ (NaN = no measurement)."""
     run(data, sensor, name, params, split, camera_sets, seed)

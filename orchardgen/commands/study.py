@@ -1,4 +1,4 @@
-"""``orchardgen study``: the paper's study from one recipe (orchardgen/study/)."""
+"""``orchardgen study run``: the paper's study from one recipe (orchardgen/study/)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from orchardgen.cluster.options import resource_options
+from orchardgen.commands import group as command_group
 
 
 def _seeds(text):
@@ -24,7 +25,14 @@ def _seeds(text):
     return seeds
 
 
-@click.command("study")
+@command_group("study")
+def group() -> None:
+    """The paper's study from one recipe, resumable.
+
+    Every step from predictions to tables; verified steps are skipped on a rerun."""
+
+
+@group.command("run")
 @click.argument("recipe")
 @click.option("--out", required=True, help="Study directory: data/, calib/, finetune/, refine/, tables/, report.html.")
 @click.option("--dry-run", is_flag=True, help="List the steps (verified ones marked) and a cost estimate; run nothing.")
@@ -37,7 +45,7 @@ def _seeds(text):
               "rendering always runs in a fresh one).")
 @resource_options
 @click.option("--wait", is_flag=True, help="slurm: wait for the jobs, then report the study's steps.")
-def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, wait, **kw):
+def run_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, wait, **kw):
     """Run a study recipe (studies/small.toml, studies/paper.toml): predictions → calibration sweep → box
     anchors → fine-tuning per box-loss mode and composition → predict → refiner grid → tables and report.html.
     Verified steps are skipped, so a killed study reruns where it stopped."""
@@ -70,7 +78,7 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, w
                              seeds=rec.seeds, res=res, signal_before=signal_before)
         for sid, jid in jobs:
             click.echo(f"{jid}  {sid}")
-        click.echo(f"submitted {len(jobs)} jobs (afterok chain); rerun `orchardgen study {recipe} --out {out}"
+        click.echo(f"submitted {len(jobs)} jobs (afterok chain); rerun `orchardgen study run {recipe} --out {out}"
                    " --executor slurm` to resubmit what is not verified")
         if wait:
             scheduler.wait_for(out, [jid for _, jid in jobs])

@@ -1,5 +1,5 @@
-"""``orchardgen submit [resources] -- COMMAND ...``: one orchardgen command as a SLURM job, the one way to send the
-learners (``train``, ``refine train``, ``selfsup train``) or any other command to the scheduler."""
+"""``orchardgen cluster submit [resources] -- COMMAND ...``: one orchardgen command as a SLURM job, the one way to
+send the learners (``da2 train``, ``refine train``, ``selfsup train``) or any other command to the scheduler."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import click
 
 from orchardgen.cluster.job import out_of
 from orchardgen.cluster.options import resource_options
+from orchardgen.commands import group as command_group
 from orchardgen.errors import InputError
 
 
@@ -28,14 +29,21 @@ def _command(argv: list[str]):
     return cmd, words
 
 
-@click.command("submit", context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
+@command_group("cluster")
+def group() -> None:
+    """Send any command to SLURM as one requeued job.
+
+    A learner stopped by SIGTERM saves latest/, the job is requeued and resumes with --resume."""
+
+
+@group.command("submit", context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
 @resource_options
-@click.option("--name", help="Job name (default: orchardgen-COMMAND).")
+@click.option("--job-name", "job_name", help="SLURM job name (default: orchardgen-COMMAND).")
 @click.option("--wait", is_flag=True, help="Wait for the job (requeues included) and exit with its outcome.")
 @click.argument("command", nargs=-1, type=click.UNPROCESSED, required=True)
-def submit_cmd(command, name, wait, **kw) -> None:
-    """Submit `orchardgen COMMAND ...` as one SLURM job (e.g. `orchardgen submit --gpus 1 --time 8:00:00 -- train
-    --data D --config C --out RUN`). The command runs as a job step in the folder of its --out; on SIGTERM (the
+def submit_cmd(command, job_name, wait, **kw) -> None:
+    """Submit `orchardgen COMMAND ...` as one SLURM job (e.g. `orchardgen cluster submit --gpus 1 --time 8:00:00 --
+    da2 train DATA --config C --out RUN`). The command runs as a job step in the folder of its --out; on SIGTERM (the
     --signal-before warning, preemption, scancel --signal=TERM) a learner saves latest/ and exits 75, the job is
     requeued, and the requeued job runs it again with --resume. The resources are checked with the scheduler
     before anything is submitted."""
@@ -51,8 +59,8 @@ def submit_cmd(command, name, wait, **kw) -> None:
         raise InputError(f"COMMAND: orchardgen {' '.join(argv[:words])} has no --out: the job runs in that folder")
     run = Path(out).resolve()
     directive("--out", run)
-    label = name or "orchardgen-" + "-".join(argv[:words])
-    directive("--name", label)
+    label = job_name or "orchardgen-" + "-".join(argv[:words])
+    directive("--job-name", label)
     scheduler.check(res)
     run.mkdir(parents=True, exist_ok=True)
     opts = [f"--job-name={label}", f"--output={run}/slurm-%j.out", *job_options(run, res, signal_before)]

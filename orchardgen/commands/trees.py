@@ -17,7 +17,9 @@ log = logging.getLogger("orchardgen.trees")
 
 @click.group("trees")
 def group() -> None:
-    """Tree models (orchardgen.tree/1): validate, inspect, import, generate, mesh."""
+    """Tree models: generate, import, inspect, mesh, validate.
+
+    Cylinder models of dormant trees (orchardgen.tree/1 JSON)."""
 
 
 @group.command("validate")

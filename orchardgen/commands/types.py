@@ -168,3 +168,69 @@ def parse_size(text, example: str = "224x168"):
     except ValueError:
         raise InputError(f"--size: must be WIDTHxHEIGHT like {example}, got {text!r}") from None
     return w, h
+
+
+# --------------------------------------------------------------------------------- the shared options
+
+#: ``DATA``: the dataset directory, the first positional argument of every command that reads a dataset.
+data_argument = click.argument("data", metavar="DATA")
+
+
+def jobs_option(what: str):
+    """``--jobs N``: parallel worker processes, everywhere (``what`` says what each one does)."""
+    return click.option("--jobs", type=count(1, 1024), default=1, show_default=True,
+                        help=f"Parallel worker processes ({what}).")
+
+
+class TorchDevice(click.ParamType):
+    """``--device`` of every torch stage: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda``,
+    ``cuda:N`` or ``mps``. The spelling is checked here; :func:`torch_device` checks the machine has it."""
+
+    name = "auto|cpu|cuda|cuda:N|mps"
+
+    def convert(self, value, param, ctx):
+        v = str(value).strip().lower()
+        if v in ("auto", "cpu", "cuda", "mps") or (v.startswith("cuda:") and v[5:].isdigit()):
+            return v
+        self.fail(f"must be auto, cpu, cuda, cuda:N or mps, got {value!r}", param, ctx)
+
+
+#: The one default of ``--device`` (every torch stage).
+TORCH_DEVICE_DEFAULT = "auto"
+
+
+def torch_device_option(f):
+    """``--device`` of a torch stage (:class:`TorchDevice`, default ``auto``)."""
+    return click.option("--device", type=TorchDevice(), default=TORCH_DEVICE_DEFAULT, show_default=True,
+                        help="Torch device: auto = CUDA when available, else the CPU.")(f)
+
+
+def torch_device(device: str | None) -> str:
+    """The device a ``--device`` value names on this machine (``auto``/None: ``cuda`` when available, else
+    ``cpu``), or a one-line InputError naming ``--device`` when this machine does not have it. Imports torch."""
+    import torch
+
+    d = TORCH_DEVICE_DEFAULT if device is None else device
+    if d == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if d == "cpu":
+        return d
+    if d.startswith("cuda"):
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            raise InputError(f"--device {d}: CUDA is not available here (use --device cpu or auto)")
+        if ":" in d and int(d.split(":")[1]) >= n:
+            raise InputError(f"--device {d}: this machine has {n} CUDA device(s) (cuda:0..cuda:{n - 1})")
+        return d
+    if d == "mps":
+        if not torch.backends.mps.is_available():
+            raise InputError(f"--device {d}: MPS is not available here (use --device cpu or auto)")
+        return d
+    raise InputError(f"--device: must be auto, cpu, cuda, cuda:N or mps, got {device!r}")
+
+
+def render_device_option(help: str):
+    """``--render-device``: the Cycles device of a Blender render (named apart from the torch ``--device``)."""
+    from orchardgen.vocab import RENDER_DEVICES
+
+    return click.option("--render-device", "render_device", type=click.Choice(RENDER_DEVICES), help=help)

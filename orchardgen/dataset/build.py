@@ -59,7 +59,7 @@ def check_device(wanted: str | None) -> None:
     found = list_devices()
     if wanted.upper() not in found:
         seen = ", ".join(f"{k} ({len(v)})" for k, v in found.items() if k != "CPU") or "no GPU"
-        raise InputError(f"--device {wanted}: Cycles reports no {wanted.upper()} device here (it reports: {seen})")
+        raise InputError(f"--render-device {wanted}: Cycles reports no {wanted.upper()} device here (it reports: {seen})")
 
 
 def prepare(recipe_path, data_dir, *, device: str | None = None, check_render_device: bool = False,

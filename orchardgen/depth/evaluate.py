@@ -1,4 +1,4 @@
-"""``orchardgen eval``: depth metrics of a metric prediction set on a split, with plots.
+"""``orchardgen predictions eval``: depth metrics of a metric prediction set on a split, with plots.
 
 Every masked GT pixel in the depth range is scored; a prediction ≤ 0 or non-finite at the floor, counted
 (``invalid_pixels``, ``invalid_fraction``). Metrics are given pixel-pooled and per image then averaged

@@ -1,4 +1,4 @@
-"""Whole-frame inference of a depth model into a prediction set: the library side of ``orchardgen predict``
+"""Whole-frame inference of a depth model into a prediction set: the library side of ``orchardgen predictions infer``
 (and ``tile``'s loading and frame loop), called by the CLI and the study alike. Models come from the
 predictor registry (:mod:`orchardgen.depth.predictor`): the caller registers the torch families first
 (``orchardgen.train.predictors.register()``, as the command layer and the study do)."""
@@ -76,7 +76,7 @@ def run_frames(data, name, p, split, per_frame, extra: dict, split_draw: dict | 
 
 @dataclass(frozen=True)
 class PredictJob:
-    """``orchardgen predict``: exactly one of ``predictor`` (a built-in name or a path), ``weights`` (a DA2
+    """``orchardgen predictions infer``: exactly one of ``predictor`` (a built-in name or a path), ``weights`` (a DA2
     directory or official .pth) and ``run_dir`` (a training run's best checkpoint)."""
 
     data: str

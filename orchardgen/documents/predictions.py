@@ -50,7 +50,7 @@ class PredictionManifest(Document):
     seconds_per_frame: float | None = None  # predict, tile
     predictor_calls: int | None = None  # predict, tile
     refine_score: dict | None = None  # refine predict: each split's RMSE
-    sensor: dict | None = None  # dataset sensors / predictions from-sensor: the simulated sensor
+    sensor: dict | None = None  # dataset sensors / predictions sensor: the simulated sensor
     pose_error: dict | None = None  # selfsup predict with predicted poses
 
     def validate(self, where: str) -> None:

@@ -3,7 +3,7 @@ its source naming the run and its stage, task by task, complete or absent.
 
 A stage gives the tasks' rows (``(task_id, [(frame_id, depth), ...])``, metric depth at the frames' size) and,
 once they are all written, what its manifest adds (a refiner's scores, self-supervised pose errors). DA2 runs
-predict through the general predictor path (``orchardgen predict --run RUN``), which writes through the same
+predict through the general predictor path (``orchardgen da2 predict --run RUN``), which writes through the same
 writer.
 """
 

@@ -139,7 +139,7 @@ def check_input_kind(ps, calib: dict | None) -> None:
     fit = None if calib is None else calib.get("kind", "metric")
     if fit is None and kind != "metric":
         raise InputError(f"--pred: {ps.name}: holds {kind} depth, not metres; the refiners take metric depth: give"
-                         f" --calib with a calibration fit on it, or a calibrated set (orchardgen calibrate apply)")
+                         f" --calib with a calibration fit on it, or a calibrated set (orchardgen predictions calibrate)")
     if fit is not None and fit != kind:
         raise InputError(f"--calib: fit on {fit} predictions, but --pred {ps.name} holds {kind} depth")
 

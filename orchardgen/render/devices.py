@@ -56,7 +56,7 @@ def pick(wanted: str, available: dict[str, list[str]]) -> str:
         return "CPU"
     if t not in available:
         seen = ", ".join(f"{k} ({len(v)})" for k, v in available.items() if k != "CPU") or "no GPU"
-        raise DeviceMissing(f"--device {wanted}: Cycles reports no {t} device here (it reports: {seen})")
+        raise DeviceMissing(f"--render-device {wanted}: Cycles reports no {t} device here (it reports: {seen})")
     return t
 
 

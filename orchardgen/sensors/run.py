@@ -1,6 +1,6 @@
 """The sensor post-pass: a sensor's depth for a dataset's frames, written as a metric prediction set.
 
-``orchardgen dataset sensors DATA --sensor zed2i`` (or ``predictions from-sensor DATA --sensor zed2i --name
+``orchardgen predictions sensor DATA --sensor zed2i`` (or ``predictions sensor DATA --sensor zed2i --name
 zed2i``) reads the shards one at a time and writes ``DATA/predictions/<name>/`` through
 :class:`orchardgen.depth.predictions.Writer` (built beside any old set and swapped in whole), so
 ``calibrate``, ``anchor``, ``eval`` (``--against`` a model's set: both on the frames they share) and the
@@ -160,7 +160,7 @@ def make_set(data_dir, sensor: Sensor, name: str, split=None, camera_sets=None, 
         raise InputError(f"{data_dir}: no shards match (split {split!r}, camera sets {list(camera_sets or []) or 'all'})")
     st = _Stats()
     measured: set[str] = set()
-    source = {"sensor": sensor.name, "type": sensor.kind, "command": "orchardgen dataset sensors"}
+    source = {"sensor": sensor.name, "type": sensor.kind, "command": "orchardgen predictions sensor"}
     picks = []  # (shard entry, frame id, sensor depth) of the frames previewed
     with Writer(data_dir, name, "metric", source) as writer:
         for k, e in enumerate(entries):

@@ -44,7 +44,7 @@ def finetune_config(path, *, seed: int, box_mode: str, camera_sets, init_tiny: b
 
 @dataclass(frozen=True)
 class FineTuneJob:
-    """``orchardgen train``: fine-tune DA2 into ``out`` (from ``weights``, else the config's ``init``)."""
+    """``orchardgen da2 train``: fine-tune DA2 into ``out`` (from ``weights``, else the config's ``init``)."""
 
     data: str
     out: str

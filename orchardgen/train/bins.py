@@ -29,7 +29,7 @@ module train jointly. Two ways to run the seed's schedule:
 
 * in one run, ``[model] bins_relative_epochs = N``: the first N epochs are stage 1, on the run's data;
 * in two runs, stage 1 on the data the user names (the paper: KITTI and NYU), stage 2 on the target data:
-  ``train --data STAGE1 --config (head = "dpt")``, then ``train --data TARGET --weights STAGE1_RUN/best
+  ``da2 train STAGE1 --config (head = "dpt")``, then ``da2 train TARGET --weights STAGE1_RUN/best
   --config (head = "bins")``: :class:`BinsDepth` takes the stage-1 model's encoder, neck and DPT head as
   they were trained (:func:`orchardgen.train.da2.build_model` loads the run's ``best/``).
 

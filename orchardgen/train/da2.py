@@ -1,5 +1,5 @@
 """Depth Anything V2 through transformers' ``DepthAnythingForDepthEstimation``: building models and the
-predictor adapter used by ``orchardgen tile`` and ``orchardgen predict``.
+predictor adapter used by ``orchardgen predictions tile`` and ``orchardgen predictions infer``.
 
 Model sources: ``da2-tiny`` (a small random configuration for tests and demos: *not pretrained*, and
 reported as such), a local Hugging Face model directory (``config.json`` + safetensors, loaded with
@@ -68,7 +68,7 @@ _CHECKPOINT_KIND = contextvars.ContextVar("orchardgen_checkpoint_kind", default=
 @contextlib.contextmanager
 def checkpoint_kind(kind: str | None):
     """Within this block, official ``.pth`` checkpoints that :func:`build_model` loads without an explicit
-    kind take ``kind`` (``orchardgen train --checkpoint-kind``; the training loop calls build_model itself)."""
+    kind take ``kind`` (``orchardgen da2 train --checkpoint-kind``; the training loop calls build_model itself)."""
     token = _CHECKPOINT_KIND.set(kind)
     try:
         yield

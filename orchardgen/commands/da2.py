@@ -1,4 +1,4 @@
-"""``orchardgen train``: fine-tune Depth Anything V2 on a dataset."""
+"""``orchardgen da2``: fine-tune Depth Anything V2 on a dataset (``train``) and predict with a run (``predict``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from pathlib import Path
 
 import click
 
-from orchardgen.commands.types import count, from_field
+from orchardgen.commands import group as command_group
+from orchardgen.commands.infer import predict, run_options
+from orchardgen.commands.types import count, data_argument, from_field, torch_device, torch_device_option
 from orchardgen.errors import InputError
 from orchardgen.vocab import EXIT_RESUMABLE
 from orchardgen.train.config import TrainConfig
@@ -17,37 +19,18 @@ from orchardgen.train.config import TrainConfig
 log = logging.getLogger("orchardgen.train")
 
 
-def check_device(device: str | None) -> None:
-    """A torch device this machine has (``cpu``, ``cuda``/``cuda:N`` with CUDA, ``mps`` with MPS), or a one-line
-    InputError naming ``--device``; None (cuda when available) passes."""
-    if device is None:
-        return
-    import torch
+@command_group("da2")
+def group() -> None:
+    """Depth Anything V2: fine-tune, predict.
 
-    try:
-        d = torch.device(device)
-    except (RuntimeError, ValueError, TypeError) as exc:
-        raise InputError(f"--device: {device!r} is not a device string (cpu, cuda, cuda:N, mps):"
-                         f" {(str(exc).splitlines() or [''])[0]}") from None
-    if d.type == "cpu":
-        return
-    if d.type == "cuda":
-        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if n == 0:
-            raise InputError(f"--device {device}: CUDA is not available here (use --device cpu)")
-        if d.index is not None and d.index >= n:
-            raise InputError(f"--device {device}: this machine has {n} CUDA device(s) (cuda:0..cuda:{n - 1})")
-        return
-    if d.type == "mps":
-        if not torch.backends.mps.is_available():
-            raise InputError(f"--device {device}: MPS is not available here (use --device cpu)")
-        return
-    raise InputError(f"--device: must be cpu, cuda, cuda:N or mps, got {device!r}")
+    `da2 train` fine-tunes DA2 (or a tiny random model) on a dataset; `da2 predict` writes a training
+    run's depth as a prediction set."""
 
 
-@click.command("train")
-@click.option("--data", required=True, help="Dataset directory (orchardgen dataset build).")
-@click.option("--config", "config_path", default="configs/train_default.toml", show_default=True)
+@group.command("train")
+@data_argument
+@click.option("--config", "config_path", help="A training configuration (configs/train_default.toml documents every"
+              " key) [default: the built-in values, those of that file]")
 @click.option("--out", required=True, help="Run directory.")
 @click.option("--weights", help="A Depth Anything V2 model directory or official .pth checkpoint to start from"
               " (overrides model.init).")
@@ -58,7 +41,7 @@ def check_device(device: str | None) -> None:
 @click.option("--init", type=click.Choice(["tiny"]), help="Start from a small random model (not pretrained).")
 @click.option("--resume", is_flag=True, help="Continue from RUN/latest exactly (optimizer, schedule, RNG, epoch).")
 @click.option("--max-steps", type=count(1), help="Stop after this many steps (with a latest checkpoint).")
-@click.option("--device", help="cpu or cuda (default: cuda when available).")
+@torch_device_option
 @click.option("--split-seed", type=from_field(TrainConfig, "split_seed"), help="Re-draw the train/val trees with this seed (data.split_seed; one"
               " render serves every seed); the draw is recorded in RUN/run_config.json.")
 @click.option("--split-trees", type=from_field(TrainConfig, "split_trees"), help="With --split-seed: how many trees to draw (default all; 10 = 8 + 2).")
@@ -76,7 +59,8 @@ def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, ma
     from orchardgen.train import config as configs
 
     manifest.load(data)  # a finished dataset, or a one-line error
-    cfg = configs.with_split(configs.load(config_path), split_seed, split_trees, val_fraction)
+    cfg = configs.with_split(configs.load(config_path) if config_path else TrainConfig(), split_seed, split_trees,
+                             val_fraction)
     if init:
         cfg.init = init
     if weights and not Path(weights).exists():
@@ -89,7 +73,7 @@ def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, ma
     world = int(os.environ.get("WORLD_SIZE", "1"))
     import torch
 
-    check_device(device)  # before anything is written to RUN/
+    device = torch_device(device)  # before anything is written to RUN/
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() and device != "cpu" else "gloo")
     from orchardgen.train.da2 import checkpoint_kind as kind_for_pth
@@ -113,3 +97,13 @@ def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, ma
         log.debug(json.dumps(s["history"]))
     if s["stopped"] == "sigterm":
         raise SystemExit(EXIT_RESUMABLE)
+
+
+@group.command("predict")
+@data_argument
+@click.option("--run", "run_dir", required=True, help="A da2 train run directory (its best checkpoint).")
+@run_options
+def predict_cmd(data, run_dir, name, input_size, split, device, split_seed, split_trees, val_fraction) -> None:
+    """Whole-frame inference of a DA2 training run into a prediction set (for calibrate and eval)."""
+    predict(data, name, None, None, run_dir, input_size, None, None, split, device, split_seed, split_trees,
+            val_fraction)
