@@ -109,7 +109,7 @@ def test_rendered_wall_depth_error_and_spread_grow_as_z_squared(wall_pairs):
 
 
 def test_dataset_sensors_writes_previews_of_the_rendered_rig(wall_pairs, tmp_path, cli):
-    """``dataset sensors`` previews its first measured frames inside the set (RGB | perfect | sensor | error, holes
+    """``predictions sensor`` previews its first measured frames inside the set (RGB | perfect | sensor | error, holes
     in the hole colour); ``dataset preview`` writes what it wrote before."""
     from orchardgen import preview
     from orchardgen.depth.predictions import PredictionSet

@@ -97,7 +97,7 @@ def _pass1(args):
     frames = box_frames = 0
     left = 0
     for f in dpairs.iter_pairs(data_dir, ps, [entry], with_geometry=True, depth_kind=spec.depth_kind,
-                              stage="anchor sweep"):
+                              stage="calibrate anchors"):
         if camera_sets and f.camera_set not in camera_sets:
             continue
         frames += 1
@@ -152,7 +152,7 @@ def _pass2(args):
     out = {k: RMSE(spec.floor) for k in strat}
     cuts = {k: by_part.CutErrors(spec.floor) for k in strat}
     fallback = 0
-    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=spec.depth_kind, stage="anchor sweep",
+    for f in dpairs.iter_pairs(data_dir, ps, [entry], depth_kind=spec.depth_kind, stage="calibrate anchors",
                               with_parts=True):
         if camera_sets and f.camera_set not in camera_sets:
             continue
@@ -201,7 +201,7 @@ def _anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str, lambdas,
         raise InputError(f"{data_dir}: the anchor sweep needs train and validation shards"
                          + (f" in camera sets {', '.join(camera_sets)}" if camera_sets else ""))
     ps = PredictionSet(data_dir, pred_name)
-    depth = dpairs.check_depth_kinds(data_dir, ps, train + val, spec.depth_kind, "anchor sweep")
+    depth = dpairs.check_depth_kinds(data_dir, ps, train + val, spec.depth_kind, "calibrate anchors")
     cov = join.coverage(ps, train + val)
     cov.warn()
     p1 = pool.map(_pass1, [(str(data_dir), pred_name, e, spec, source, camera_sets) for e in train], rows_of(train))

@@ -1,4 +1,4 @@
-"""``calibrate fit`` and ``calibrate apply``: α, β from train trees, scored on validation trees.
+"""``calibrate fit`` and ``predictions calibrate``: α, β from train trees, scored on validation trees.
 
 Pass 1 streams every frame once and accumulates preprocessed statistics: the global and per-shot fits
 from train frames only, per-tree fits from each tree's own frames (non-finite predictions are left out of
@@ -384,7 +384,7 @@ def apply(data_dir, calib: Calibration, pred_name: str, out_name: str, granulari
           force: bool = False, where: str = "--calib") -> dict:
     """Write a new (metric) prediction set: the calibration applied to every frame of ``pred_name``, after
     :func:`orchardgen.depth.provenance.check_provenance` (``force``: a mismatch is a warning). Pixels the fit
-    maps to no positive depth are stored non-finite and counted (the manifest's ``calibration``); ``eval``
+    maps to no positive depth are stored non-finite and counted (the manifest's ``calibration``); ``predictions eval``
     scores them at the floor."""
     from orchardgen.depth.predictions import Writer
 

@@ -1,5 +1,5 @@
 """The calibration stages as library calls: one typed job per command (``calibrate sweep``, ``calibrate fit``,
-``calibrate apply``, ``anchor sweep``, ``eval``), run by the CLI and by the study alike.
+``predictions calibrate``, ``calibrate anchors``, ``predictions eval``), run by the CLI and by the study alike.
 
 Each job is a dataclass of typed settings (the options' grammar parsed by :func:`pairs` and :func:`numbers`);
 its ``run()`` checks what it reads, does the work and writes its outputs through their documents
@@ -149,7 +149,7 @@ class FitJob:
         return cal
 
 
-# ---------------------------------------------------------------------------------------- calibrate apply
+# ---------------------------------------------------------------------------------- predictions calibrate
 
 @dataclass(frozen=True)
 class ApplyJob:
@@ -169,7 +169,7 @@ class ApplyJob:
                      where=f"--calib: {self.calib}")
 
 
-# ---------------------------------------------------------------------------------------- anchor sweep
+# ------------------------------------------------------------------------------------ calibrate anchors
 
 PAPER_LAMBDAS = (0.0, 1e-5, 1e-4, 0.005, 0.05, 0.1, 0.25, 1.0, 2.0)
 

@@ -1,4 +1,4 @@
-"""``orchardgen predictions`` (every producer of a prediction set, and ``eval``) and ``calibrate`` (``sweep``,
+"""``orchardgen predictions`` (every producer of a prediction set, and ``predictions eval``) and ``calibrate`` (``sweep``,
 ``fit``, ``anchors``): the calibration study."""
 
 from __future__ import annotations

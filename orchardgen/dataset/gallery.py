@@ -1,5 +1,5 @@
 """``dataset preview``: a gallery page of a few frames per shard (:func:`write_gallery`); and the sensor previews of
-``dataset sensors`` (:func:`write_sensor_gallery`).
+``predictions sensor`` (:func:`write_sensor_gallery`).
 
 The gallery (``OUT/index.html``) shows each frame as four panels — RGB | depth | labels over the RGB | tree parts with
 their cut points — under column headings, grouped by shard (split / tree / material / camera set) with a contents

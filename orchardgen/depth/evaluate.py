@@ -56,7 +56,7 @@ def _metric_set(data_dir, name: str, option: str) -> PredictionSet:
     ps = PredictionSet(data_dir, name)
     if ps.kind != "metric":
         raise InputError(f"{option}: {name} holds {ps.kind} predictions; calibrate them first"
-                         " (orchardgen calibrate fit, then calibrate apply)")
+                         " (orchardgen calibrate fit, then predictions calibrate)")
     return ps
 
 

@@ -18,7 +18,7 @@ by median(g)/median(p) first.
 α·x + β ≤ 0, a metric prediction, a refined map) is clamped to a floor (:data:`FLOOR_M`, 1 mm by default) by
 :func:`clamp_scored`, scored there and counted: every report carries ``invalid_pixels`` and
 ``invalid_fraction``. :class:`RMSE` is the small mergeable accumulator that calibration, anchors, training
-validation and refiners score with; :class:`MetricAccumulator` holds every metric for ``eval``.
+validation and refiners score with; :class:`MetricAccumulator` holds every metric for ``predictions eval``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Ground truth ⋈ predictions, frame by frame: :func:`iter_pairs` (through :mod:`orchardgen.depth.join`) gives
-each frame's GT depth, labels and prediction (:class:`FramePair`), what calibration, ``eval`` and a sensor's
+each frame's GT depth, labels and prediction (:class:`FramePair`), what calibration, ``predictions eval`` and a sensor's
 scoring read.
 
 **Pixels.** A frame's *scored* pixels are the mask's pixels with GT depth > 0 (:func:`scored_pixels`):

@@ -1,6 +1,6 @@
 """What a calibration was made from, recorded and checked.
 
-``calibrate fit`` (calib.json), ``calibrate sweep`` (best.json), ``anchor sweep`` and ``eval`` record a
+``calibrate fit`` (calib.json), ``calibrate sweep`` (best.json), ``calibrate anchors`` and ``predictions eval`` record a
 ``provenance`` object (:func:`record`):
 
 * ``dataset``: its ``name``, ``plan_sha256`` and ``manifest_sha256`` (the sha256 of ``DATA/dataset.json``,
@@ -10,7 +10,7 @@
   ``predictions.json``);
 * the settings of the run: ``mask``, ``space``, ``config`` (preprocessing), ``depth_kind``, ``floor_m``.
 
-:func:`check_provenance` is what ``calibrate apply``, ``anchor sweep --best`` and the refiner's ``--calib``
+:func:`check_provenance` is what ``predictions calibrate``, ``calibrate anchors --best`` and the refiner's ``--calib``
 call before using such a file: another dataset, another prediction set, or the same set rewritten since,
 is a one-line error; ``force`` turns it into a warning. The documents (:mod:`orchardgen.documents`) require
 the record: a file without one is refused when it is read; an empty one (a file written by hand) is used with

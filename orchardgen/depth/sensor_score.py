@@ -1,6 +1,6 @@
-"""Holes are part of what a sensor is: coverage and the RMSE over measured pixels, beside ``eval``'s figures.
+"""Holes are part of what a sensor is: coverage and the RMSE over measured pixels, beside ``predictions eval``'s figures.
 
-``eval`` scores every masked GT pixel, a hole (NaN) at the floor like any invalid depth; for a sensor's set
+``predictions eval`` scores every masked GT pixel, a hole (NaN) at the floor like any invalid depth; for a sensor's set
 (a prediction set whose manifest has a ``sensor`` block, :mod:`orchardgen.sensors.run`) it adds
 :func:`score`'s block:
 
@@ -63,7 +63,7 @@ def _pass(args):
 
 def score(data_dir, pred_set, entries, mask: str, lo: float, hi: float, floor: float, depth_kind=None,
           only: dict | None = None, pool: Workers | None = None) -> dict:
-    """The sensor block of ``eval`` (see the module docstring); ``only``: task id → frame ids to score;
+    """The sensor block of ``predictions eval`` (see the module docstring); ``only``: task id → frame ids to score;
     ``pool``: the caller's worker processes (None: this process)."""
     parts = (pool or Workers(1)).map(_pass, [(str(data_dir), pred_set.name, e, mask, lo, hi, floor, depth_kind,
                                               None if only is None else only.get(e["task_id"], set()))

@@ -1,4 +1,4 @@
-"""The ``anchor sweep`` result (``anchor.json``): each box-anchor strategy's line and validation RMSE.
+"""The ``calibrate anchors`` result (``anchor.json``): each box-anchor strategy's line and validation RMSE.
 
 Written by :func:`orchardgen.calib.run.anchor`; read through :meth:`AnchorSweep.read` (the study's anchor table).
 """

@@ -1,4 +1,4 @@
-"""``calib.json``: the calibration ``calibrate fit`` writes; ``calibrate apply`` and the refiners' ``--calib`` read it.
+"""``calib.json``: the calibration ``calibrate fit`` writes; ``predictions calibrate`` and the refiners' ``--calib`` read it.
 
 Written by :func:`orchardgen.calib.run.fit` (the ``calibrate fit`` command), read only through
 :meth:`Calibration.read`: its schema, every key, the types and the ranges (space, kind, mask, finite α and β,

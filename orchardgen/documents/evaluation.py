@@ -1,6 +1,6 @@
-"""An ``eval`` report (``eval_<split>_<mask>.json``): a metric prediction set scored against ground truth.
+"""An ``predictions eval`` report (``eval_<split>_<mask>.json``): a metric prediction set scored against ground truth.
 
-Written by :func:`orchardgen.calib.run.evaluate_to` (the ``eval`` command); read through :meth:`EvalReport.read`
+Written by :func:`orchardgen.calib.run.evaluate_to` (the ``predictions eval`` command); read through :meth:`EvalReport.read`
 (the study's tables).
 """
 

@@ -46,11 +46,11 @@ class PredictionManifest(Document):
     missing: list[str]
     extra: list[str]
     generation: str
-    calibration: dict | None = None  # calibrate apply: pixels without a positive calibrated depth
+    calibration: dict | None = None  # predictions calibrate: pixels without a positive calibrated depth
     seconds_per_frame: float | None = None  # predict, tile
     predictor_calls: int | None = None  # predict, tile
     refine_score: dict | None = None  # refine predict: each split's RMSE
-    sensor: dict | None = None  # dataset sensors / predictions sensor: the simulated sensor
+    sensor: dict | None = None  # predictions sensor: the simulated sensor
     pose_error: dict | None = None  # selfsup predict with predicted poses
 
     def validate(self, where: str) -> None:

@@ -1,7 +1,7 @@
 """``best.json``: the best preprocessing of a ``calibrate sweep`` and its Table-2 numbers.
 
 Written by :func:`orchardgen.calib.run.sweep`; read through :meth:`SweepBest.read` by ``calibrate fit --best``,
-``anchor sweep --best`` and the study's calibration table.
+``calibrate anchors --best`` and the study's calibration table.
 """
 
 from __future__ import annotations

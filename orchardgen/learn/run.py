@@ -39,7 +39,7 @@ RUN_FILES = (CONFIG, SUMMARY, EPOCHS, STEPS, TENSORBOARD, "latest", ".old-latest
 
 @dataclasses.dataclass
 class RunConfig(Document):
-    """``run_config.json``: written when a run starts, read by ``--resume`` and by ``predict --run``."""
+    """``run_config.json``: written when a run starts, read by ``--resume`` and by ``da2 predict``."""
 
     SCHEMA = "orchardgen.run-config/2"
     stage: str

@@ -1,5 +1,5 @@
 """``orchardgen refine sweep``: the ablation grid (model × inputs × pairs × fusion) over seeds, each run
-trained, used to predict the validation split (a prediction set for ``eval``) and scored on the target mask
+trained, used to predict the validation split (a prediction set for ``predictions eval``) and scored on the target mask
 at ``base.score_at`` (working size by default, as the seed did) — a table like the paper's Table 15:
 validation RMSE per view then averaged (the headline) and pixel-pooled, mean ± std over seeds. Every run
 starts from ``base`` (arch, lr, epochs, patience, size, dino, calib: its ``config.json``); a grid with a

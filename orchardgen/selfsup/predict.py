@@ -1,8 +1,8 @@
-"""``selfsup predict``: a run's depth for every frame of a split, as a prediction set that ``eval`` scores.
+"""``selfsup predict``: a run's depth for every frame of a split, as a prediction set that ``predictions eval`` scores.
 
 Depth is predicted at the run's working size and resized to each frame's size (bilinear, pixel-centre
 aligned). The set's kind is ``metric``: with ground-truth poses the network's depth is in metres; with
-predicted poses it is known up to scale, and ``eval``'s median-scaled block is the fair score (or
+predicted poses it is known up to scale, and ``predictions eval``'s median-scaled block is the fair score (or
 ``--scale median`` writes each frame multiplied by median(GT)/median(pred) over its GT pixels, the usual
 monocular protocol; a diagnostic that reads the ground truth). With predicted poses, the pose error (ATE/RPE)
 of the split's sequences against the rendered poses is recorded in ``predictions.json`` (``pose_error``).

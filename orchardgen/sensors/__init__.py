@@ -11,7 +11,7 @@
 * :mod:`orchardgen.sensors.run`: the post-pass over a dataset's shards that writes a sensor's depth as a
   metric prediction set (``DATA/predictions/<name>/``, holes as NaN, the sensor in its manifest, previews of a
   few frames in its ``preview/``);
-* :mod:`orchardgen.depth.sensor_score` (beside ``eval``): coverage and the RMSE over measured pixels.
+* :mod:`orchardgen.depth.sensor_score` (beside ``predictions eval``): coverage and the RMSE over measured pixels.
 
 Noise is seeded per frame (:func:`orchardgen.sensors.presets.frame_rng`): the same seed and frame give the
 same measurement. numpy and OpenCV only (no bpy, no torch).

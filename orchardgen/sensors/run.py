@@ -1,13 +1,12 @@
 """The sensor post-pass: a sensor's depth for a dataset's frames, written as a metric prediction set.
 
-``orchardgen predictions sensor DATA --sensor zed2i`` (or ``predictions sensor DATA --sensor zed2i --name
-zed2i``) reads the shards one at a time and writes ``DATA/predictions/<name>/`` through
-:class:`orchardgen.depth.predictions.Writer` (built beside any old set and swapped in whole), so
-``calibrate``, ``anchor``, ``eval`` (``--against`` a model's set: both on the frames they share) and the
-refiners take a sensor like any depth model. The perfect depth in the shards is untouched.
+``orchardgen predictions sensor DATA --sensor zed2i [--name NAME]`` reads the shards one at a time and writes
+``DATA/predictions/<name>/`` through :class:`orchardgen.depth.predictions.Writer` (built beside any old set and
+swapped in whole), so ``calibrate``, ``calibrate anchors``, ``predictions eval`` (``--against`` a model's set: both
+on the frames they share) and the refiners take a sensor like any depth model. The perfect depth in the shards is untouched.
 
 * Values are planar depth in metres at the frame's resolution; **NaN marks a hole** (no measurement), which
-  the study scores at its floor and ``eval`` reports as coverage (:mod:`orchardgen.depth.sensor_score`).
+  the study scores at its floor and ``predictions eval`` reports as coverage (:mod:`orchardgen.depth.sensor_score`).
 * **Stereo** measures the left view of each rectified stereo pair (:mod:`orchardgen.sensors.stereo`); right
   and centre views, mono frames and rigs that are not rectified pinhole pairs have no measurement (they are
   the set's ``missing`` frames, and the manifest's ``sensor.skipped`` says why, with an example frame).

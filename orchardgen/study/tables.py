@@ -1,7 +1,7 @@
 """The study's tables (Markdown, CSV, JSON: mean ± std over seeds) and its one-page report.
 
 Every number comes from a typed document a step wrote (``best.json`` of a calibration sweep, the anchor
-JSON, ``eval`` reports: :mod:`orchardgen.documents`; a training run's or refiner's ``summary.json``:
+JSON, ``predictions eval`` reports: :mod:`orchardgen.documents`; a training run's or refiner's ``summary.json``:
 :mod:`orchardgen.study.learners`), as the table specs of :mod:`orchardgen.study.specs` say; each table's JSON
 names those files (``sources``). std is the sample standard deviation (n − 1) over seeds; one run gives "—".
 """
