@@ -302,7 +302,7 @@ def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_
     cfg_path = tmp_path / "bins.toml"
     cfg_path.write_text(text)
     run = tmp_path / "run"
-    res = run_process("train", "--data", ref, "--config", cfg_path, "--out", run, env=ONE_THREAD)
+    res = run_process("da2", "train", ref, "--config", cfg_path, "--out", run, env=ONE_THREAD)
     assert res.returncode == 0, res.stderr
     out = res.stdout + res.stderr
     assert "bins head (64 uniform bins" in out and "epoch 0 relative branch only" in out, out
@@ -314,10 +314,10 @@ def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_
     assert history[-1]["val_rmse_per_image"] < 0.85 * history[0]["val_rmse_per_image"], history
     info = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
     assert info["head"] == "bins" and info["bins"] == 64
-    res = run_process("predict", "--data", ref, "--run", run, "--name", "bins", "--split", "val", "--input-size",
+    res = run_process("da2", "predict", ref, "--run", run, "--name", "bins", "--split", "val", "--input-size",
                       "56", env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **ONE_THREAD})
     assert res.returncode == 0, res.stderr
-    res = run_process("eval", ref, "--pred", "bins", "--mask", "trunk", "--no-plots", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", ref, "--pred", "bins", "--mask", "trunk", "--no-plots", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["frames"] > 0 and math.isfinite(e["pooled"]["rmse"])

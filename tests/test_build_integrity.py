@@ -219,7 +219,7 @@ def test_refused_build_changes_nothing(ref, tmp_path, monkeypatch):
     assert _snapshot(out) == before  # before: trees/tiny_s5_003.json was written, then the build refused
     # A device Cycles does not report: refused before the plan is written.
     monkeypatch.setattr(builds, "list_devices", lambda env=None: {"CPU": ["cpu"]})
-    with pytest.raises(InputError, match="--device optix: Cycles reports no OPTIX device"):
+    with pytest.raises(InputError, match="--render-device optix: Cycles reports no OPTIX device"):
         builds.build(_recipes(tmp_path / "r2"), tmp_path / "fresh", device="optix")
     assert not (tmp_path / "fresh").exists()
 

@@ -111,7 +111,7 @@ def test_calibrate_fit_reports_the_cut_point_error_of_each_fit(cut_data, tmp_pat
 
 def test_eval_reports_the_cut_point_error_as_eval_by_part_does(cut_data, tmp_path):
     out = tmp_path / "e.json"
-    res = run_process("eval", cut_data, "--pred", "met", "--mask", "tree", "--no-plots", "--out", out)
+    res = run_process("predictions", "eval", cut_data, "--pred", "met", "--mask", "tree", "--no-plots", "--out", out)
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())
     at_px, to_pt, _ = _direct(cut_data, "met", "val", lambda f, raw: raw.astype(np.float64))
@@ -127,7 +127,7 @@ def test_eval_reports_the_cut_point_error_as_eval_by_part_does(cut_data, tmp_pat
 
 def test_anchor_reports_the_cut_point_error_per_strategy(cut_data, tmp_path):
     out = tmp_path / "anchor.json"
-    res = run_process("anchor", "sweep", cut_data, "--pred", "rel", "--camera-set", "box_stereo", "--out", out)
+    res = run_process("calibrate", "anchors", cut_data, "--pred", "rel", "--camera-set", "box_stereo", "--out", out)
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())
     s = doc["strategies"]
@@ -164,7 +164,7 @@ def test_shards_without_pruning_ground_truth_say_so(tmp_path):
     assert c["frames"] == c["frames_without_parts"] == 4
     assert c["global"] is None and c["per_shot"] is None and c["uncalibrated"] is None
     assert "cut points (val, global fit): n/a (no pruning ground truth" in res.stdout
-    res = run_process("eval", d, "--pred", "p", "--no-plots", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", d, "--pred", "p", "--no-plots", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["cut_point_depth_error"] is None and e["frames_without_parts"] == 4 and "n/a" in res.stdout

@@ -120,12 +120,12 @@ def test_one_nan_pixel_in_three_is_counted_and_scored_at_the_floor(rdata, tmp_pa
     assert row["val_rmse_per_image"] == pytest.approx(per_image, rel=1e-5)
 
     # calibrate apply keeps them non-finite and counts them; eval scores them at the floor.
-    res = run_process("calibrate", "apply", d, "--calib", out, "--pred", "nan3", "--name", "nan3_cal")
+    res = run_process("predictions", "calibrate", d, "--calib", out, "--pred", "nan3", "--name", "nan3_cal")
     assert res.returncode == 0, res.stderr
     man = json.loads((d / "predictions" / "nan3_cal" / "predictions.json").read_text())
     all_bad = sum(int(_scored(f).sum() + 2) // 3 for f in dataset.open(d).frames())
     assert man["calibration"]["invalid_pixels"] == all_bad and f"invalid: {all_bad} of" in res.stdout
-    res = run_process("eval", d, "--pred", "nan3_cal", "--no-plots", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", d, "--pred", "nan3_cal", "--no-plots", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     assert (e["invalid_pixels"], e["pixels"]) == (bad, n) and e["invalid_fraction"] == pytest.approx(bad / n)
@@ -133,7 +133,7 @@ def test_one_nan_pixel_in_three_is_counted_and_scored_at_the_floor(rdata, tmp_pa
     assert e["per_image"]["rmse"] == pytest.approx(per_image, rel=1e-5)
 
     # anchor sweep: the strategies are scored the same way.
-    res = run_process("anchor", "sweep", d, "--pred", "nan3", "--camera-set", "box_stereo", "--out",
+    res = run_process("calibrate", "anchors", d, "--pred", "nan3", "--camera-set", "box_stereo", "--out",
                       tmp_path / "a.json")
     assert res.returncode == 0, res.stderr
     a = json.loads((tmp_path / "a.json").read_text())["strategies"]["base"]
@@ -265,8 +265,8 @@ def test_range_and_fisheye_frames_are_refused_unless_told(mixed, cli, tmp_path):
     _write(d, "as_stored")
     for args in (("calibrate", "fit", d, "--pred", "as_stored", "--out", tmp_path / "c.json"),
                  ("calibrate", "sweep", d, "--pred", "as_stored", "--out", tmp_path / "sw"),
-                 ("anchor", "sweep", d, "--pred", "as_stored", "--out", tmp_path / "a.json"),
-                 ("eval", d, "--pred", "as_stored", "--no-plots", "--out", tmp_path / "e.json")):
+                 ("calibrate", "anchors", d, "--pred", "as_stored", "--out", tmp_path / "a.json"),
+                 ("predictions", "eval", d, "--pred", "as_stored", "--no-plots", "--out", tmp_path / "e.json")):
         _one_line_error(cli(*args), "range depth from a fisheye_equisolid camera", "mixes planar and range",
                         "--depth-kind planar")
     assert not (tmp_path / "c.json").exists()
@@ -283,11 +283,11 @@ def test_range_and_fisheye_frames_are_refused_unless_told(mixed, cli, tmp_path):
     fit = cli("calibrate", "fit", d, "--pred", "range", "--depth-kind", "range", "--out", tmp_path / "r.json")
     assert fit.exit_code == 0 and json.loads((tmp_path / "r.json").read_text())["global"]["val_rmse_pooled"] < 1e-5
     _write(d, "planar_m", value=lambda f: f["depth"], depth_kind="planar")
-    res = cli("eval", d, "--pred", "planar_m", "--depth-kind", "planar", "--mask", "tree", "--no-plots",
+    res = cli("predictions", "eval", d, "--pred", "planar_m", "--depth-kind", "planar", "--mask", "tree", "--no-plots",
               "--out", tmp_path / "e.json")
     assert res.exit_code == 0, res.stderr
     assert json.loads((tmp_path / "e.json").read_text())["pooled"]["rmse"] < 1e-6
-    res = cli("anchor", "sweep", d, "--pred", "planar", "--depth-kind", "planar", "--out", tmp_path / "a.json")
+    res = cli("calibrate", "anchors", d, "--pred", "planar", "--depth-kind", "planar", "--out", tmp_path / "a.json")
     assert res.exit_code == 0, res.stderr
     # Box geometry of a fisheye frame goes through its own lens, in the depth kind compared.
     n = 0
@@ -349,13 +349,13 @@ def test_provenance_is_recorded_and_checked(tmp_path, cli):
     cal = Calibration.read(out)
     assert provenance.check_provenance(cal, d, "a") == []
     # Another prediction set: an error, or with --force a warning.
-    _one_line_error(cli("calibrate", "apply", d, "--calib", out, "--pred", "b", "--name", "b_cal"),
+    _one_line_error(cli("predictions", "calibrate", d, "--calib", out, "--pred", "b", "--name", "b_cal"),
                     "calib.json", "made from prediction set 'a', not 'b'", "--force")
-    res = cli("calibrate", "apply", d, "--calib", out, "--pred", "b", "--name", "b_cal", "--force")
+    res = cli("predictions", "calibrate", d, "--calib", out, "--pred", "b", "--name", "b_cal", "--force")
     assert res.exit_code == 0 and "warning" in res.stderr and "made from prediction set 'a'" in res.stderr
     # The same set rewritten since.
     _write(d, "a", value=lambda f: 3.0 * f["depth"])
-    _one_line_error(cli("calibrate", "apply", d, "--calib", out, "--pred", "a", "--name", "a_cal"),
+    _one_line_error(cli("predictions", "calibrate", d, "--calib", out, "--pred", "a", "--name", "a_cal"),
                     "prediction set 'a' was rewritten since")
     with pytest.raises(InputError, match="rewritten since"):
         provenance.check_provenance(cal, d, "a")
@@ -372,10 +372,10 @@ def test_provenance_is_recorded_and_checked(tmp_path, cli):
     # without the record is refused (the document requires it).
     bare = tmp_path / "bare.json"
     bare.write_text(json.dumps({**doc, "provenance": {}}))
-    res = cli("calibrate", "apply", d, "--calib", bare, "--pred", "a", "--name", "a_cal")
+    res = cli("predictions", "calibrate", d, "--calib", bare, "--pred", "a", "--name", "a_cal")
     assert res.exit_code == 0 and "records no provenance" in res.stderr
     bare.write_text(json.dumps({k: v for k, v in doc.items() if k != "provenance"}))
-    _one_line_error(cli("calibrate", "apply", d, "--calib", bare, "--pred", "a", "--name", "a_cal"),
+    _one_line_error(cli("predictions", "calibrate", d, "--calib", bare, "--pred", "a", "--name", "a_cal"),
                     "bare.json", "provenance: missing")
 
 
@@ -390,14 +390,14 @@ def test_anchor_best_uses_the_sweep_mask_and_checks_its_provenance(tmp_path, cli
     b = json.loads(best.read_text())
     assert b["mask"] == "tree" and b["provenance"]["pred"]["name"] == "a"
     assert b["best"]["val_rmse_per_image"] == b["best_preprocessing_val_rmse_per_image"]
-    res = cli("anchor", "sweep", d, "--pred", "a", "--best", best, "--out", tmp_path / "a1.json")
+    res = cli("calibrate", "anchors", d, "--pred", "a", "--best", best, "--out", tmp_path / "a1.json")
     assert res.exit_code == 0, res.stderr
     assert json.loads((tmp_path / "a1.json").read_text())["mask"] == "tree"
-    res = cli("anchor", "sweep", d, "--pred", "a", "--best", best, "--mask", "trunk", "--out", tmp_path / "a2.json")
+    res = cli("calibrate", "anchors", d, "--pred", "a", "--best", best, "--mask", "trunk", "--out", tmp_path / "a2.json")
     assert res.exit_code == 0 and json.loads((tmp_path / "a2.json").read_text())["mask"] == "trunk"
-    _one_line_error(cli("anchor", "sweep", d, "--pred", "b", "--best", best, "--out", tmp_path / "a3.json"),
+    _one_line_error(cli("calibrate", "anchors", d, "--pred", "b", "--best", best, "--out", tmp_path / "a3.json"),
                     "--best", "made from prediction set 'a', not 'b'")
-    res = cli("anchor", "sweep", d, "--pred", "b", "--best", best, "--force", "--out", tmp_path / "a3.json")
+    res = cli("calibrate", "anchors", d, "--pred", "b", "--best", best, "--force", "--out", tmp_path / "a3.json")
     assert res.exit_code == 0 and "warning" in res.stderr
     s = json.loads((tmp_path / "a3.json").read_text())["strategies"]["base"]
     assert {"val_rmse_per_image", "val_rmse_pooled", "val_invalid_pixels", "val_invalid_fraction"} <= set(s)
@@ -409,7 +409,7 @@ def test_eval_of_two_sets_on_the_frames_they_share(tmp_path, cli):
     shared = lambda e, f: e["tree_id"] == "t1" or f["frame_id"].endswith(".l")  # noqa: E731
     _write(d, "b", value=lambda f: f["depth"] + 0.3, keep=shared)
     _write(d, "a_shared", value=lambda f: f["depth"] + 0.1, keep=shared)
-    res = cli("eval", d, "--pred", "a", "--against", "b", "--mask", "tree", "--no-plots")
+    res = cli("predictions", "eval", d, "--pred", "a", "--against", "b", "--mask", "tree", "--no-plots")
     assert res.exit_code == 0, res.stderr
     path = d / "predictions" / "a" / "eval_val_tree_vs_b.json"
     doc = json.loads(path.read_text())
@@ -418,11 +418,11 @@ def test_eval_of_two_sets_on_the_frames_they_share(tmp_path, cli):
     assert doc["frames"] == 9 and doc["against"]["frames"] == 9 and doc["against"]["pred"] == "b"
     assert doc["pooled"]["rmse"] == pytest.approx(0.1, rel=1e-5) and doc["against"]["pooled"]["rmse"] == pytest.approx(0.3, rel=1e-5)
     # The same numbers as a set that holds only those frames.
-    assert cli("eval", d, "--pred", "a_shared", "--mask", "tree", "--no-plots", "--out", tmp_path / "s.json").exit_code == 0
+    assert cli("predictions", "eval", d, "--pred", "a_shared", "--mask", "tree", "--no-plots", "--out", tmp_path / "s.json").exit_code == 0
     s = json.loads((tmp_path / "s.json").read_text())
     assert doc["pooled"] == s["pooled"] and doc["per_image"] == s["per_image"] and doc["pixels"] == s["pixels"]
     # One set: unchanged (all its frames, no comparison keys).
-    assert cli("eval", d, "--pred", "a", "--mask", "tree", "--no-plots").exit_code == 0
+    assert cli("predictions", "eval", d, "--pred", "a", "--mask", "tree", "--no-plots").exit_code == 0
     one = json.loads((d / "predictions" / "a" / "eval_val_tree.json").read_text())
     assert one["frames"] == 12 and "shared" not in one and "against" not in one
-    _one_line_error(cli("eval", d, "--pred", "a", "--against", "a", "--no-plots"), "--against")
+    _one_line_error(cli("predictions", "eval", d, "--pred", "a", "--against", "a", "--no-plots"), "--against")

@@ -107,23 +107,23 @@ def test_apply_then_eval(data, tmp_path):
     d = _synth(data)
     calib = tmp_path / "c.json"
     assert run_process("calibrate", "fit", d, "--pred", "synth", "--out", calib).returncode == 0
-    res = run_process("calibrate", "apply", d, "--calib", calib, "--pred", "synth", "--name", "synth_cal")
+    res = run_process("predictions", "calibrate", d, "--calib", calib, "--pred", "synth", "--name", "synth_cal")
     assert res.returncode == 0, res.stderr
-    res = run_process("eval", d, "--pred", "synth_cal", "--mask", "trunk", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", d, "--pred", "synth_cal", "--mask", "trunk", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     c = json.loads(calib.read_text())
     assert e["pooled"]["rmse"] == pytest.approx(c["global"]["val_rmse_pooled"], rel=1e-4)  # float32 storage
     assert e["pooled"]["delta1"] == 1.0 and set(e["per_image"]) >= {"abs_rel", "silog", "silog100", "r2"}
     assert (tmp_path / "e_density.png").stat().st_size > 1000 and (tmp_path / "e_residual.png").exists()
-    res = run_process("eval", d, "--pred", "synth", "--mask", "trunk", "--no-plots", "--out", tmp_path / "raw.json")
+    res = run_process("predictions", "eval", d, "--pred", "synth", "--mask", "trunk", "--no-plots", "--out", tmp_path / "raw.json")
     assert json.loads((tmp_path / "raw.json").read_text())["pooled"]["rmse"] > 0.5  # uncalibrated
 
 
 def test_eval_rejects_relative_predictions(data, tmp_path):
     d, files, _ = data
     assert run_process("predictions", "import", d, "--name", "rel", "--from", files, "--kind", "relative").returncode == 0
-    res = run_process("eval", d, "--pred", "rel")
+    res = run_process("predictions", "eval", d, "--pred", "rel")
     assert res.returncode == 2 and "calibrate them first" in res.stderr
 
 
@@ -168,7 +168,7 @@ def test_anchor_sweep_cli(data, tmp_path):
     d = _synth(data)
     for mode in ("gt", "geometry"):
         out = tmp_path / f"anchor_{mode}.json"
-        res = run_process("anchor", "sweep", d, "--pred", "synth", "--box-depth", mode, "--camera-set", "box_stereo",
+        res = run_process("calibrate", "anchors", d, "--pred", "synth", "--box-depth", mode, "--camera-set", "box_stereo",
                           "--out", out)
         assert res.returncode == 0, res.stderr
         doc = json.loads(out.read_text())

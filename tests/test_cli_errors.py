@@ -68,7 +68,7 @@ def test_name_over_255_bytes(files):
 def test_json_nested_10000_deep(files):
     one_line_error(run_process("trees", "validate", files / "deep.json"), "deep.json", "nested too deeply")
     one_line_error(run_process("trees", "info", files / "deep.json"), "deep.json", "nested too deeply")
-    one_line_error(run_process("calibrate", "apply", files, "--calib", files / "deep.json", "--pred", "a",
+    one_line_error(run_process("predictions", "calibrate", files, "--calib", files / "deep.json", "--pred", "a",
                                "--name", "b"), "--calib", "deep.json")
 
 
@@ -76,16 +76,16 @@ def test_json_nested_10000_deep(files):
     (("calibrate", "fit", "D", "--pred", "p", "--min-gt-std", "nan", "--out", "c.json"), "--min-gt-std"),
     (("calibrate", "fit", "D", "--pred", "p", "--min-gt-std", "-1", "--out", "c.json"), "--min-gt-std"),
     (("calibrate", "fit", "D", "--pred", "p", "--erosion", "100000", "--out", "c.json"), "--erosion"),
-    (("anchor", "sweep", "D", "--pred", "p", "--lambdas", "0,nan", "--out", "a.json"), "--lambdas"),
-    (("anchor", "sweep", "D", "--pred", "p", "--lambdas", "-1", "--out", "a.json"), "--lambdas"),
-    (("anchor", "sweep", "D", "--pred", "p", "--out", "a.txt"), "--out"),
+    (("calibrate", "anchors", "D", "--pred", "p", "--lambdas", "0,nan", "--out", "a.json"), "--lambdas"),
+    (("calibrate", "anchors", "D", "--pred", "p", "--lambdas", "-1", "--out", "a.json"), "--lambdas"),
+    (("calibrate", "anchors", "D", "--pred", "p", "--out", "a.txt"), "--out"),
     (("calibrate", "sweep", "D", "--pred", "p", "--min-gt-std", "0,inf", "--out", "s"), "--min-gt-std"),
-    (("eval", "D", "--pred", "p", "--range", "nan", "2"), "--range"),
+    (("predictions", "eval", "D", "--pred", "p", "--range", "nan", "2"), "--range"),
     (("predictions", "import", "D", "--name", "p", "--from", "F", "--scale", "nan"), "--scale"),
     (("trees", "mesh", str(TINY), "--out", "x.ply", "--segments", "100000"), "--segments"),
     (("trees", "import-qsm", "afile", "--out", "o", "--spur-max-length", "inf"), "--spur-max-length"),
     (("trees", "import-qsm", "afile", "--out", "o", "--spur-max-radius", "nan"), "--spur-max-radius"),
-    (("eval", "D", "--pred", "p", "--split", "../x"), "--split"),
+    (("predictions", "eval", "D", "--pred", "p", "--split", "../x"), "--split"),
 ])
 def test_nan_negative_and_unbounded_numbers(files, args, needle):
     one_line_error(run_process(*args, cwd=files), needle)
@@ -95,7 +95,7 @@ def test_nan_negative_and_unbounded_numbers(files, args, needle):
                                          ("space", "space: must be one of depth, inverse"),
                                          ("kind", "kind: must be one of"), ("winsor", "winsor[1]")])
 def test_calib_json_values_are_checked(files, name, needle):
-    one_line_error(run_process("calibrate", "apply", files, "--calib", files / f"{name}.json", "--pred", "a",
+    one_line_error(run_process("predictions", "calibrate", files, "--calib", files / f"{name}.json", "--pred", "a",
                                "--name", "b"), f"{name}.json", needle)
 
 
@@ -108,9 +108,9 @@ def test_damaged_internal_json_of_the_wrong_shape(tmp_path):
 
 
 def test_empty_pth_and_bad_device_strings(files):
-    one_line_error(run_process("predict", "--data", files, "--weights", files / "empty.pth", "--name", "t"),
+    one_line_error(run_process("predictions", "infer", files, "--weights", files / "empty.pth", "--name", "t"),
                    "empty.pth")
-    one_line_error(run_process("predict", "--data", files, "--predictor", "da2-tiny", "--name", "t",
+    one_line_error(run_process("predictions", "infer", files, "--predictor", "da2-tiny", "--name", "t",
                                "--device", "cud"), "--device")
 
 
@@ -124,9 +124,9 @@ def _cuda_available() -> bool:
 def test_device_cuda_without_cuda(ref, tmp_path):
     if _cuda_available():
         pytest.skip("this machine has CUDA")
-    one_line_error(run_process("predict", "--data", ref, "--predictor", "da2-tiny", "--name", "t", "--device", "cuda"),
+    one_line_error(run_process("predictions", "infer", ref, "--predictor", "da2-tiny", "--name", "t", "--device", "cuda"),
                    "--device")
-    one_line_error(run_process("train", "--data", ref, "--out", tmp_path / "run", "--init", "tiny", "--max-steps", "1",
+    one_line_error(run_process("da2", "train", ref, "--out", tmp_path / "run", "--init", "tiny", "--max-steps", "1",
                                "--device", "cuda", cwd=ROOT), "--device")
 
 

@@ -404,22 +404,22 @@ def test_refine_cli_reads_the_config_and_options_override_it(tmp_path, monkeypat
     conf = tmp_path / "r.toml"
     conf.write_text((ROOT / "configs" / "refine_default.toml").read_text()
                     .replace("epochs = 5", "epochs = 7").replace("lr = 1e-3", "lr = 0.02"))
-    res = cli("refine", "train", "--data", "d", "--pred", "p", "--out", tmp_path / "run", "--config", conf,
+    res = cli("refine", "train", "d", "--pred", "p", "--out", tmp_path / "run", "--config", conf,
               "--lr", "0.5", "--size", "112x56", "--no-fusion")
     assert res.exit_code == 0, res.output
     assert seen["train"] == RefineConfig(pred="p", epochs=7, lr=0.5, width=112, height=56, fusion=False)
-    res = cli("refine", "train", "--data", "d", "--pred", "p", "--out", tmp_path / "run")
+    res = cli("refine", "train", "d", "--pred", "p", "--out", tmp_path / "run")
     assert res.exit_code == 0 and seen["train"] == RefineConfig(pred="p")
     for args, message in [(["--lr", "nan"], "--lr: must be finite, got nan"),
                           (["--residual", "-1"], "--residual: must be >= 0, got -1.0"),
                           (["--pairs", "9"], "--pairs: must be an integer <= 8, got 9")]:
-        res = run_process("refine", "train", "--data", "d", "--pred", "p", "--out", tmp_path / "x", *args)
+        res = run_process("refine", "train", "d", "--pred", "p", "--out", tmp_path / "x", *args)
         assert res.returncode == 2 and message in res.stderr and res.stderr.count("\n") == 1, res.stderr
-    res = cli("refine", "sweep", "--data", "d", "--pred", "p", "--out", tmp_path / "sw", "--config", conf,
-              "--inputs", "rgbd,depth", "--mask", "trunk")
+    res = cli("refine", "sweep", "d", "--pred", "p", "--out", tmp_path / "sw", "--config", conf,
+              "--inputs", "rgbd,depth", "--target", "trunk")
     assert res.exit_code == 0, res.output
     base, axes = seen["sweep"]
     assert base == RefineConfig(pred="p", epochs=7, lr=0.02, target="trunk")
     assert axes == (None, ("rgbd", "depth"), None, None, None)
-    res = run_process("refine", "sweep", "--data", "d", "--pred", "p", "--out", tmp_path / "sw", "--models", "cnn,vit")
+    res = run_process("refine", "sweep", "d", "--pred", "p", "--out", tmp_path / "sw", "--models", "cnn,vit")
     assert res.returncode == 2 and "--models: must be one of cnn, dino, got 'vit'" in res.stderr

@@ -18,7 +18,7 @@ def test_auto_order_and_missing_devices():
     assert pick("auto", {"HIP": ["B"], "CPU": ["cpu"]}) == "HIP"
     assert pick("auto", {"CPU": ["cpu"]}) == "CPU"
     assert pick("cpu", everything) == "CPU" and pick("hip", everything) == "HIP"
-    with pytest.raises(DeviceMissing, match="--device optix: Cycles reports no OPTIX device here"):
+    with pytest.raises(DeviceMissing, match="--render-device optix: Cycles reports no OPTIX device here"):
         pick("optix", {"CUDA": ["A"], "CPU": ["cpu"]})
 
 
@@ -35,8 +35,8 @@ pytestmark = pytest.mark.blender
 def test_enumeration_in_a_fresh_process():
     found = _cycles_devices()
     assert "CPU" in found and found["CPU"]
-    res = run_process("devices")
-    assert res.returncode == 0 and "--device auto would use:" in res.stdout
+    res = run_process("scene", "devices")
+    assert res.returncode == 0 and "--render-device auto would use:" in res.stdout
 
 
 def test_absent_device_is_a_one_line_error(tmp_path):
@@ -45,10 +45,10 @@ def test_absent_device_is_a_one_line_error(tmp_path):
     if missing is None:
         pytest.skip("every GPU type is present")
     out = tmp_path / "out"
-    res = run_process("render", "--recipe", DATA / "small_scene.toml", "--tree", TINY, "--out", out,
-                      "--device", missing, "--camera-set", "front")
+    res = run_process("scene", "render", "--recipe", DATA / "small_scene.toml", "--tree", TINY, "--out", out,
+                      "--render-device", missing, "--camera-set", "front")
     assert res.returncode == 2
-    assert res.stderr.strip() == (f"orchardgen: error: --device {missing}: Cycles reports no {missing.upper()} device"
+    assert res.stderr.strip() == (f"orchardgen: error: --render-device {missing}: Cycles reports no {missing.upper()} device"
                                   f" here (it reports: {', '.join(f'{k} ({len(v)})' for k, v in found.items() if k != 'CPU') or 'no GPU'})")
     assert not out.exists()
 

@@ -294,7 +294,7 @@ def test_train_predict_eval_on_rendered_fisheye_frames(fisheye_data, tmp_path):
     cfg = tmp_path / "fish.toml"
     cfg.write_text(text)
     run = tmp_path / "run"
-    res = run_process("train", "--data", fisheye_data, "--config", cfg, "--out", run)
+    res = run_process("da2", "train", fisheye_data, "--config", cfg, "--out", run)
     assert res.returncode == 0, res.stderr
     summary = json.loads((run / "summary.json").read_text())
     h = summary["history"]
@@ -308,7 +308,7 @@ def test_train_predict_eval_on_rendered_fisheye_frames(fisheye_data, tmp_path):
     best = json.loads((run / "best" / "orchardgen.json").read_text())["model_info"]
     assert best["depth_kind"] == "frame" and best["parameters"]["daa"] > 0
 
-    res = run_process("predict", "--data", fisheye_data, "--run", run, "--name", "daa", "--split", "val",
+    res = run_process("da2", "predict", fisheye_data, "--run", run, "--name", "daa", "--split", "val",
                       "--input-size", "112")
     assert res.returncode == 0, res.stderr
     from orchardgen.depth.predictions import PredictionSet
@@ -316,10 +316,10 @@ def test_train_predict_eval_on_rendered_fisheye_frames(fisheye_data, tmp_path):
     ps = PredictionSet(fisheye_data, "daa")
     assert ps.kind == "metric" and ps.manifest["source"]["model"]["depth_kind"] == "frame"
     # Range depth is never scored as planar without being told; told range, the report says so.
-    res = run_process("eval", fisheye_data, "--pred", "daa", "--mask", "tree", "--no-plots")
+    res = run_process("predictions", "eval", fisheye_data, "--pred", "daa", "--mask", "tree", "--no-plots")
     assert res.returncode == 2 and "range" in res.stderr
     out = tmp_path / "eval.json"
-    res = run_process("eval", fisheye_data, "--pred", "daa", "--mask", "tree", "--no-plots", "--depth-kind", "range",
+    res = run_process("predictions", "eval", fisheye_data, "--pred", "daa", "--mask", "tree", "--no-plots", "--depth-kind", "range",
                       "--out", out)
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())

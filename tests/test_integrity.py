@@ -161,7 +161,7 @@ def test_set_names_and_manifest_task_ids_cannot_leave_the_folder(data, tmp_path)
     doc = json.loads(dj.read_text())
     doc["shards"][0]["task_id"] = "../../../x"
     dj.write_text(json.dumps(doc))
-    res = run_process("predict", "--data", data, "--predictor", "test-luma", "--name", "q")
+    res = run_process("predictions", "infer", data, "--predictor", "test-luma", "--name", "q")
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
     assert not list(tmp_path.rglob("x.parquet")) and not (data / "predictions" / "q").exists()
 
@@ -261,7 +261,7 @@ def test_calibrate_apply_in_place_rewrites_whole(data, tmp_path):
     _write(data, "c", 1.5).finish([], [])
     calib = calibration_json(alpha=2.0, beta=0.5, pred="c")
     (tmp_path / "calib.json").write_text(json.dumps(calib))
-    res = run_process("calibrate", "apply", data, "--calib", tmp_path / "calib.json", "--pred", "c", "--name", "c")
+    res = run_process("predictions", "calibrate", data, "--calib", tmp_path / "calib.json", "--pred", "c", "--name", "c")
     assert res.returncode == 0, res.stderr
     got, man = _read_set(data, "c")
     assert man["source"]["calibrated_from"] == "c" and all(np.allclose(v, 3.5) for v in got.values())
@@ -282,10 +282,10 @@ cli(sys.argv[1:], prog_name="orchardgen")
 
 @pytest.mark.blender
 def test_sigkill_of_predict_mid_run_keeps_the_old_set_whole(data):
-    res = run_process("predict", "--data", data, "--predictor", "test-vignette", "--name", "p")
+    res = run_process("predictions", "infer", data, "--predictor", "test-vignette", "--name", "p")
     assert res.returncode == 0, res.stderr
     old, man = _read_set(data, "p")
-    proc = subprocess.Popen([sys.executable, "-c", SLOW_PREDICT, "predict", "--data", str(data), "--predictor",
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_PREDICT, "predictions", "infer", str(data), "--predictor",
                              "test-luma", "--name", "p"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     staging = data / "predictions" / ".staging~"
     deadline = time.monotonic() + 120
@@ -301,7 +301,7 @@ def test_sigkill_of_predict_mid_run_keeps_the_old_set_whole(data):
     got, man2 = _read_set(data, "p")  # the old set, whole
     assert man2 == man and set(got) == set(old) and all(np.array_equal(got[k], old[k]) for k in old)
     assert len(_staging(data)) == 1  # the dead writer's folder ...
-    res = run_process("predict", "--data", data, "--predictor", "test-luma", "--name", "p")
+    res = run_process("predictions", "infer", data, "--predictor", "test-luma", "--name", "p")
     assert res.returncode == 0, res.stderr
     assert _staging(data) == []  # ... is cleaned by the next writer, whose set is whole
     new, man3 = _read_set(data, "p")

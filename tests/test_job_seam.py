@@ -142,8 +142,8 @@ def test_protocol_round_trips():
     for parse in (protocol.parse_progress, protocol.parse_timing, protocol.parse_scene):
         assert parse("Fra:1 Mem:12.3M | Rendering 1 / 16 samples\n") is None
     assert protocol.parse_timing(protocol.format_scene(scene)) is None
-    err = protocol.format_input_error("--device optix: Cycles reports no OPTIX device here")
-    assert protocol.parse_input_error(f"Blender quit\n{err}\n") == "--device optix: Cycles reports no OPTIX device here"
+    err = protocol.format_input_error("--render-device optix: Cycles reports no OPTIX device here")
+    assert protocol.parse_input_error(f"Blender quit\n{err}\n") == "--render-device optix: Cycles reports no OPTIX device here"
     assert protocol.parse_input_error("Traceback ...\n") is None
     found = {"CUDA": ["NVIDIA H100"], "CPU": ["AMD EPYC"]}
     assert protocol.parse_devices("Blender 5.0.1\n" + protocol.format_devices(found) + "\n") == found

@@ -118,11 +118,9 @@ def test_kill_of_dataset_build_at_the_shard_write(ref, tmp_path):
     assert run_process("dataset", "validate", out).returncode == 0
 
 
-@pytest.mark.parametrize("cmd", [["dataset", "sensors", "{d}", "--sensor", "azure_kinect_nfov", "--name", "s"],
-                                 ["predictions", "from-sensor", "{d}", "--sensor", "azure_kinect_nfov", "--name", "s"]],
-                         ids=["dataset-sensors", "from-sensor"])
-def test_kill_of_a_sensor_run_at_its_write(pair, cmd):
+def test_kill_of_a_sensor_run_at_its_write(pair):
     a, b = pair
+    cmd = ["predictions", "sensor", "{d}", "--sensor", "azure_kinect_nfov", "--name", "s"]
     args = lambda d: [x.format(d=d) for x in cmd]  # noqa: E731
     assert run_process(*args(a)).returncode == 0
     _kill_when(args(b), "orchardgen.sensors.tof:measure", _staged_parquet(b))
@@ -135,7 +133,7 @@ def test_kill_of_a_sensor_run_at_its_write(pair, cmd):
 
 def test_kill_of_predict_at_its_write(pair):
     a, b = pair
-    args = lambda d: ["predict", "--data", d, "--predictor", "test-luma", "--name", "p"]  # noqa: E731
+    args = lambda d: ["predictions", "infer", d, "--predictor", "test-luma", "--name", "p"]  # noqa: E731
     assert run_process(*args(a)).returncode == 0
     _kill_when(args(b), "orchardgen.depth.predictor:LumaPredictor.predict", _staged_parquet(b))
     assert _leftovers(b)
@@ -149,8 +147,8 @@ def test_kill_of_calibrate_apply_at_its_write(pair, tmp_path):
     a, b = pair
     (tmp_path / "calib.json").write_text(json.dumps(calibration_json(pred="p")))
     for d in (a, b):
-        assert run_process("predict", "--data", d, "--predictor", "test-luma", "--name", "p").returncode == 0
-    args = lambda d: ["calibrate", "apply", d, "--calib", tmp_path / "calib.json", "--pred", "p",  # noqa: E731
+        assert run_process("predictions", "infer", d, "--predictor", "test-luma", "--name", "p").returncode == 0
+    args = lambda d: ["predictions", "calibrate", d, "--calib", tmp_path / "calib.json", "--pred", "p",  # noqa: E731
                       "--name", "c"]
     assert run_process(*args(a)).returncode == 0
     _kill_when(args(b), "orchardgen.calib.data:calibrated_depth", _staged_parquet(b))

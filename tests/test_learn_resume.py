@@ -102,29 +102,29 @@ def assert_same(case: Case, a, b):
 
 def case(name, ref, seq, pred, cfg) -> Case:
     if name == "da2-bins":  # paper 001's two stages in one run: killed in stage 1 (no bins module yet)
-        return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
-                    ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
+        return Case(name, ref, ["da2", "train", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
+                    ["da2", "predict", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
                     'schema = "orchardgen.train/1"\n[model]\ninit = "tiny"\nhead = "bins"\nbins = 16\n'
                     'bins_relative_epochs = 1\n[data]\nsize = 28\nbatch_size = 2\nshuffle_buffer = 4\n[optim]\n'
                     'lr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n')
     if name == "selfsup-mogadepth":  # paper 003's networks as published (MambaSync, ResNet-18 pose), tiny input
-        return Case(name, seq, ["selfsup", "train", "--data", seq, "--config", cfg, "--size", "64x48", "--device",
-                                "cpu"], ["selfsup", "predict", "--data", seq, "--split", "val", "--device", "cpu"],
+        return Case(name, seq, ["selfsup", "train", seq, "--config", cfg, "--size", "64x48", "--device",
+                                "cpu"], ["selfsup", "predict", seq, "--split", "val", "--device", "cpu"],
                     'schema = "orchardgen.selfsup/1"\ndepth_net = "mogadepth"\npose_net = "resnet18"\n'
                     'moga_widths = [8, 8, 16, 16]\nmoga_n = 1\nstate_dim = 8\nbatch = 2\nepochs = 2\n'
                     'lr = 2e-3\npatience = 2\ncheckpoint_every = 1\n')
     if name == "da2":
-        return Case(name, ref, ["train", "--data", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
-                    ["predict", "--data", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
+        return Case(name, ref, ["da2", "train", ref, "--config", cfg, "--init", "tiny", "--device", "cpu"],
+                    ["da2", "predict", ref, "--split", "val", "--input-size", "56", "--device", "cpu"],
                     'schema = "orchardgen.train/1"\n[model]\ninit = "tiny"\n[data]\nsize = 28\nbatch_size = 2\n'
                     'shuffle_buffer = 4\n[optim]\nlr = 3e-4\n[train]\nepochs = 2\npatience = 2\ncheckpoint_every = 1\n')
     if name == "refine":
-        return Case(name, ref, ["refine", "train", "--data", ref, "--pred", pred, "--config", cfg],
-                    ["refine", "predict", "--data", ref, "--split", "val"],
+        return Case(name, ref, ["refine", "train", ref, "--pred", pred, "--config", cfg],
+                    ["refine", "predict", ref, "--split", "val"],
                     'schema = "orchardgen.refine/1"\nbase = 8\nlevels = 2\nwidth = 80\nheight = 56\nlr = 3e-3\n'
                     'warmup_steps = 2\nepochs = 3\npatience = 3\ncheckpoint_every = 1\n')
-    return Case(name, seq, ["selfsup", "train", "--data", seq, "--config", cfg, "--size", "64x48", "--device", "cpu"],
-                ["selfsup", "predict", "--data", seq, "--split", "val", "--device", "cpu"],
+    return Case(name, seq, ["selfsup", "train", seq, "--config", cfg, "--size", "64x48", "--device", "cpu"],
+                ["selfsup", "predict", seq, "--split", "val", "--device", "cpu"],
                 'schema = "orchardgen.selfsup/1"\nbase = 8\npose_base = 8\nbatch = 2\nepochs = 2\nlr = 2e-3\n'
                 'patience = 2\ncheckpoint_every = 1\n')
 

@@ -441,15 +441,15 @@ def test_predict_and_train_options_on_a_dataset(ref, tmp_path):
     from tests.conftest import run_process
 
     rel = _save(official_state(SMALL, seed=8), tmp_path / "depth_anything_v2_vits.pth")
-    res = run_process("predict", "--data", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56")
+    res = run_process("predictions", "infer", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56")
     assert res.returncode == 2 and "--checkpoint-kind" in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    res = run_process("predict", "--data", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56",
+    res = run_process("predictions", "infer", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56",
                       "--checkpoint-kind", "relative")
     assert res.returncode == 0, res.stderr
     doc = json.loads((ref / "predictions" / "o_rel" / "predictions.json").read_text())
     assert doc["kind"] == "disparity" and doc["source"]["model"]["pos_embed_interpolation"] == "official"
     __import__("shutil").rmtree(ref / "predictions" / "o_rel")
-    res = run_process("tile", ref, "--predictor", "test-luma", "--name", "o_x", "--checkpoint-kind", "metric")
+    res = run_process("predictions", "tile", ref, "--predictor", "test-luma", "--name", "o_x", "--checkpoint-kind", "metric")
     assert res.returncode == 2 and "only for an official Depth Anything V2 .pth" in res.stderr
-    res = run_process("train", "--data", ref, "--out", tmp_path / "run", "--init", "tiny", "--checkpoint-kind", "metric")
+    res = run_process("da2", "train", ref, "--out", tmp_path / "run", "--init", "tiny", "--checkpoint-kind", "metric")
     assert res.returncode == 2 and "--checkpoint-kind: only with --weights" in res.stderr

@@ -316,7 +316,7 @@ def test_eval_by_part_diameter_and_cut_points(pruning_render, pruning_dataset, t
     assert 0.005 - 1e-6 <= cut["mean"] <= 0.02 + 1e-6 and cut["rmse"] <= 0.02 + 1e-6
     assert doc["frames"] == len(got) and doc["frames_without_parts"] == 0
     # The CLI hook.
-    res = cli("eval", pruning_dataset, "--pred", "shifted", "--mask", "tree", "--by", "part", "--by", "diameter",
+    res = cli("predictions", "eval", pruning_dataset, "--pred", "shifted", "--mask", "tree", "--by", "part", "--by", "diameter",
               "--out", tmp_path / "eval.json")
     assert res.exit_code == 0, res.output
     written = json.loads((tmp_path / "eval.json").read_text())

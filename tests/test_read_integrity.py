@@ -126,7 +126,7 @@ def test_manifest_ids_and_paths_that_leave_the_dataset_are_refused(data, tmp_pat
     (data / "dataset.json").write_text(json.dumps(man))
     for args in (("dataset", "validate", data), ("dataset", "info", data),
                  ("dataset", "export", data, "--out", tmp_path / "exp"),
-                 ("predict", "--data", data, "--predictor", "test-luma", "--name", "q")):
+                 ("predictions", "infer", data, "--predictor", "test-luma", "--name", "q")):
         _one_line(cli(*args), "dataset.json", f"shards[0].{field}")
     assert not list(tmp_path.rglob("x.parquet")) and not (data / "predictions" / "q").exists()
     assert not (tmp_path / "exp").exists()
@@ -306,8 +306,8 @@ def test_atomic_write_errors_name_the_target(tmp_path, monkeypatch):
 # ------------------------------------------------------------------------------------- numbers, sizes
 
 def test_numeric_options_are_bounded_before_anything_runs(data, tmp_path, cli):
-    _one_line(cli("tile", data, "--predictor", "test-luma", "--name", "t", "--overlap", "nan"), "--overlap")
-    for cmd in (("tile", data), ("predict", "--data", data)):
+    _one_line(cli("predictions", "tile", data, "--predictor", "test-luma", "--name", "t", "--overlap", "nan"), "--overlap")
+    for cmd in (("predictions", "tile", data), ("predictions", "infer", data)):
         _one_line(cli(*cmd, "--predictor", "test-luma", "--name", "t", "--input-size", "100000"),
                   "--input-size", "4096")
     _one_line(cli("dataset", "rectify", data, "--out", tmp_path / "r", "--width", "100000"), "--width")
@@ -316,7 +316,7 @@ def test_numeric_options_are_bounded_before_anything_runs(data, tmp_path, cli):
     with pytest.raises(InputError, match="more than"):
         check_size(16384, 16384)
     run = tmp_path / "run"
-    _one_line(cli("train", "--data", data, "--out", run, "--init", "tiny", "--max-steps", "1", "--device", "meta"),
+    _one_line(cli("da2", "train", data, "--out", run, "--init", "tiny", "--max-steps", "1", "--device", "meta"),
               "--device")
     assert not run.exists()
 

@@ -126,14 +126,14 @@ def test_refine_learns_then_predict_and_eval(ref, tmp_path):
 
     name = _input_set(ref)
     run = tmp_path / "run"
-    res = run_process("refine", "train", "--data", ref, "--pred", name, "--out", run, "--epochs", "8", "--size", "80x56",
+    res = run_process("refine", "train", ref, "--pred", name, "--out", run, "--epochs", "8", "--size", "80x56",
                       "--lr", "3e-3")
     assert res.returncode == 0, res.stderr
     hist = json.loads((run / "summary.json").read_text())["history"]
     assert hist[-1]["train_loss"] < 0.8 * hist[0]["train_loss"], hist
-    res = run_process("refine", "predict", "--run", run, "--data", ref, "--name", "refined", "--split", "val")
+    res = run_process("refine", "predict", ref, "--run", run, "--name", "refined", "--split", "val")
     assert res.returncode == 0, res.stderr
-    res = run_process("eval", ref, "--pred", "refined", "--mask", "tree", "--no-plots", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", ref, "--pred", "refined", "--mask", "tree", "--no-plots", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["frames"] == 2 and e["frames_missing_prediction"] == 2  # the mono front frames have no group
@@ -148,7 +148,7 @@ def test_sweep_writes_the_ablation_table(ref, tmp_path):
     from tests.conftest import run_process
 
     name = _input_set(ref, "refine_in3")
-    res = run_process("refine", "sweep", "--data", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",
+    res = run_process("refine", "sweep", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",
                       "--inputs", "rgbd,depth", "--seeds", "0,1", "--epochs", "1", "--size", "80x56")
     assert res.returncode == 0, res.stderr
     table = (tmp_path / "sw" / "table.md").read_text()
@@ -158,14 +158,14 @@ def test_sweep_writes_the_ablation_table(ref, tmp_path):
     assert "per view" in table and "pooled" in table and "working size" in table
     assert {"val_rmse_per_view_mean", "val_rmse_pooled_mean", "score_at"} <= set(rows[0].split(","))
     # A rerun over the finished sweep is refused; --resume keeps the runs (nothing left to train).
-    args = ("refine", "sweep", "--data", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",
+    args = ("refine", "sweep", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",
             "--inputs", "rgbd,depth", "--seeds", "0,1", "--epochs", "1", "--size", "80x56")
     res = run_process(*args)
     assert res.returncode == 2 and "already holds a refinement run" in res.stderr, res.stderr
     res = run_process(*args, "--resume")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "sw" / "table.md").read_text() == table
-    res = run_process("refine", "train", "--data", ref, "--pred", name, "--out", tmp_path / "x", "--pairs", "2")
+    res = run_process("refine", "train", ref, "--pred", name, "--out", tmp_path / "x", "--pairs", "2")
     assert res.returncode == 2 and "no stereo groups of 2 pair(s)" in res.stderr
     import shutil
 

@@ -154,7 +154,7 @@ def test_refine_train_refuses_a_relative_set_in_one_line(ref, tmp_path, cli):
     w.finish([], [])
     try:
         out = tmp_path / "run"
-        res = cli("refine", "train", "--data", ref, "--pred", name, "--out", out, "--epochs", "1", "--size", "80x56")
+        res = cli("refine", "train", ref, "--pred", name, "--out", out, "--epochs", "1", "--size", "80x56")
         assert res.exit_code == 2
         errors = [line for line in res.stderr.splitlines() if line.startswith("orchardgen: error:")]
         assert errors == [f"orchardgen: error: --pred: {name}: holds relative depth, not metres; the refiners take"

@@ -317,7 +317,7 @@ def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
     calib = tmp_path / "c.json"
     calib.write_text(json.dumps(calibration_json(alpha=0.8, beta=0.0, pred=inputs)))
     out = tmp_path / "sw"
-    res = run_process("refine", "sweep", "--data", ref, "--pred", inputs, "--out", out, "--models", "cnn,dino",
+    res = run_process("refine", "sweep", ref, "--pred", inputs, "--out", out, "--models", "cnn,dino",
                       "--arch", "paper", "--lr", "0.002", "--epochs", "1", "--patience", "1", "--size", "112x112",
                       "--dino", "tiny", "--calib", calib, "--seeds", "3")
     assert res.returncode == 0, res.stderr
@@ -333,7 +333,7 @@ def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
     rows = json.loads((out / "sweep.json").read_text())
     assert [(r["model"], r["arch"], r["pretrained"]) for r in rows] == [("cnn", "paper", True), ("dino", "paper", False)]
     # A size the grid's (compact) dino cannot take is refused before any run starts.
-    res = run_process("refine", "sweep", "--data", ref, "--pred", inputs, "--out", tmp_path / "sw2", "--models",
+    res = run_process("refine", "sweep", ref, "--pred", inputs, "--out", tmp_path / "sw2", "--models",
                       "cnn,dino", "--arch", "compact", "--size", "96x64")
     assert res.returncode == 2 and "--size: width and height must be multiples of 8 and of 14" in res.stderr
     assert not (tmp_path / "sw2" / "runs").exists()

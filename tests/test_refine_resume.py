@@ -75,13 +75,13 @@ def setup(ref, inputs, tmp_path_factory, cli_module):
     cfg = d / "refine.toml"
     cfg.write_text(CONFIG)
     base = d / "base"
-    res = cli_module("refine", "train", "--data", ref, "--pred", inputs, "--config", cfg, "--out", base)
+    res = cli_module("refine", "train", ref, "--pred", inputs, "--config", cfg, "--out", base)
     assert res.exit_code == 0, res.output
     return cfg, base
 
 
 def start(ref, cfg, out, *extra):
-    return subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "refine", "train", "--data", str(ref), "--pred",
+    return subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "refine", "train", str(ref), "--pred",
                              PRED, "--config", str(cfg), "--out", str(out), *extra],
                             cwd=ROOT, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -123,7 +123,7 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
     assert not (run / "summary.json").exists()  # it really was cut short
     d = run / "latest" if (run / "latest").is_dir() else run / ".old-latest"  # a kill between two renames
     assert json.loads((d / "train_state.json").read_text())["step"] < total_steps(base)
-    res = cli_module("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume")
+    res = cli_module("refine", "train", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)
 
@@ -144,7 +144,7 @@ def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tm
     summary = json.loads((run / "summary.json").read_text())
     state = json.loads((run / "latest" / "train_state.json").read_text())
     assert summary["stopped"] == "sigterm" and 1 <= state["step"] == summary["step"] < total_steps(base)
-    res = cli_module("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume")
+    res = cli_module("refine", "train", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)
     assert "75" in cli_module("refine", "train", "--help").output
@@ -155,14 +155,14 @@ def test_existing_run_refused_unless_resume_or_overwrite(ref, setup, cli_module,
     run = tmp_path / "again"
     shutil.copytree(base, run)
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    res = cli_module("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--out", run, "--lr", "0.5")
+    res = cli_module("refine", "train", ref, "--pred", PRED, "--config", cfg, "--out", run, "--lr", "0.5")
     assert res.exit_code == 2 and "already holds a refinement run; use --resume" in res.output, res.output
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # nothing touched
-    res = cli_module("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume",
+    res = cli_module("refine", "train", ref, "--pred", PRED, "--config", cfg, "--out", run, "--resume",
                      "--lr", "0.5")
     assert res.exit_code == 2 and "was started with lr = 0.003" in res.output, res.output
     (run / "stray.txt").write_text("mine")
-    res = cli_module("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--out", run, "--overwrite")
+    res = cli_module("refine", "train", ref, "--pred", PRED, "--config", cfg, "--out", run, "--overwrite")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)
     assert (run / "stray.txt").read_text() == "mine"  # --overwrite removes the run's files only
@@ -275,7 +275,7 @@ def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, 
     hist = read_epochs(base)
     last = hist[-1]
     try:
-        res = cli_module("refine", "predict", "--run", base, "--data", ref, "--name", "refine_resume_out", "--split",
+        res = cli_module("refine", "predict", ref, "--run", base, "--name", "refine_resume_out", "--split",
                          "val")
         assert res.exit_code == 0, res.output
         doc = json.loads((ref / "predictions" / "refine_resume_out" / "predictions.json").read_text())
@@ -285,13 +285,13 @@ def test_predict_reports_its_score_and_full_resolution_matches_eval(ref, setup, 
         best = next(h for h in hist if h["epoch"] == last["best_epoch"])
         assert work["rmse_per_view"] == pytest.approx(best["val_rmse_per_view"], rel=1e-6)
         assert work["rmse_pooled"] == pytest.approx(best["val_rmse_pooled"], rel=1e-6)
-        res = cli_module("refine", "predict", "--run", base, "--data", ref, "--name", "refine_resume_out", "--split",
+        res = cli_module("refine", "predict", ref, "--run", base, "--name", "refine_resume_out", "--split",
                          "val", "--score-at", "full")
         assert res.exit_code == 0, res.output
         full = json.loads((ref / "predictions" / "refine_resume_out" / "predictions.json")
                           .read_text())["refine_score"]["val"]
         assert full["score_at"] == "full" and full["pixels"] > work["pixels"]
-        res = cli_module("eval", ref, "--pred", "refine_resume_out", "--mask", "tree", "--no-plots", "--out",
+        res = cli_module("predictions", "eval", ref, "--pred", "refine_resume_out", "--mask", "tree", "--no-plots", "--out",
                          tmp_path / "e.json")
         assert res.exit_code == 0, res.output
         e = json.loads((tmp_path / "e.json").read_text())
@@ -314,7 +314,7 @@ def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
     good, other = tmp_path / "good.json", tmp_path / "other.json"
     good.write_text(json.dumps({**calib, "provenance": prov}))
     other.write_text(json.dumps({**calib, "provenance": {**prov, "pred": {**prov["pred"], "name": "another_set"}}}))
-    args = ("refine", "train", "--data", ref, "--pred", PRED, "--config", cfg, "--max-steps", "1")
+    args = ("refine", "train", ref, "--pred", PRED, "--config", cfg, "--max-steps", "1")
     res = cli_module(*args, "--out", tmp_path / "a", "--calib", other)
     assert res.exit_code == 2 and "made from prediction set 'another_set'" in res.output, res.output
     assert not (tmp_path / "a").exists()
@@ -322,7 +322,7 @@ def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
     assert res.exit_code == 0, res.output
     res = cli_module(*args, "--out", tmp_path / "c", "--calib", good)
     assert res.exit_code == 0, res.output
-    predict = ("refine", "predict", "--run", tmp_path / "b", "--data", ref, "--name", "refine_prov", "--split", "val")
+    predict = ("refine", "predict", ref, "--run", tmp_path / "b", "--name", "refine_prov", "--split", "val")
     try:
         res = cli_module(*predict)
         assert res.exit_code == 2 and "made from prediction set 'another_set'" in res.output, res.output

@@ -12,7 +12,7 @@ RECIPE = DATA / "small_scene.toml"
 
 
 def _render(out, *extra):
-    res = run_process("render", "--recipe", RECIPE, "--tree", TINY, "--out", out, *extra)
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", TINY, "--out", out, *extra)
     assert res.returncode == 0, res.stderr
     return {fid: frames.read(out, fid) for fid in frames.list_ids(out)}
 
@@ -93,7 +93,7 @@ def test_stereo_pair(renders):
 
 def test_gt_only_depth_and_labels_match_full_render(tmp_path, renders):
     out = tmp_path / "gt"
-    res = run_process("render", "--recipe", RECIPE, "--tree", TINY, "--out", out, "--gt-only",
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", TINY, "--out", out, "--gt-only",
                       "--camera-set", "front")
     assert res.returncode == 0, res.stderr
     for fid in frames.list_ids(out):
@@ -112,7 +112,7 @@ def test_gt_only_depth_and_labels_match_full_render(tmp_path, renders):
 ])
 def test_bad_render_options(tmp_path, args, fragment):
     out = tmp_path / "out"
-    res = run_process("render", "--recipe", RECIPE, "--tree", TINY, "--out", out, *args)
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", TINY, "--out", out, *args)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and fragment in res.stderr and "Traceback" not in res.stderr
     assert not out.exists()
@@ -122,9 +122,9 @@ def test_bad_recipe_and_tree(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(RECIPE.read_text().replace("samples = 4", "samples = -4"))
     out = tmp_path / "out"
-    res = run_process("render", "--recipe", bad, "--tree", TINY, "--out", out)
+    res = run_process("scene", "render", "--recipe", bad, "--tree", TINY, "--out", out)
     assert res.returncode == 2 and f"{bad}: render.samples: must be an integer >= 1, got -4" in res.stderr
-    res = run_process("render", "--recipe", RECIPE, "--tree", tmp_path / "missing.json", "--out", out)
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", tmp_path / "missing.json", "--out", out)
     assert res.returncode == 2 and "missing.json: no such file" in res.stderr
     assert not out.exists()
 
@@ -133,7 +133,7 @@ def test_texture_dir_needs_colour_and_normal(tmp_path):
     tex = tmp_path / "tex"
     tex.mkdir()
     (tex / "bark_color.png").write_bytes(b"")
-    res = run_process("render", "--recipe", RECIPE, "--tree", TINY, "--out", tmp_path / "o", "--texture-dir", tex)
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", TINY, "--out", tmp_path / "o", "--texture-dir", tex)
     assert res.returncode == 2 and "no normal-map image" in res.stderr
 
 
@@ -148,7 +148,7 @@ def test_user_textures_render(tmp_path):
     normal[:] = (255, 128, 128)  # BGR of (128, 128, 255): a flat normal map
     cv2.imwrite(str(tex / "bark_normal.png"), normal)
     out = tmp_path / "o"
-    res = run_process("render", "--recipe", RECIPE, "--tree", TINY, "--out", out, "--texture-dir", tex,
+    res = run_process("scene", "render", "--recipe", RECIPE, "--tree", TINY, "--out", out, "--texture-dir", tex,
                       "--camera-set", "front", "--samples", "1")
     assert res.returncode == 0, res.stderr
     ids = frames.list_ids(out)

@@ -279,16 +279,16 @@ def test_cli_train_predict_eval_with_gt_poses(seq, tmp_path, cli):
     conf = tmp_path / "s.toml"
     conf.write_text('schema = "orchardgen.selfsup/1"\nbase = 8\npose_base = 8\nbatch = 2\nepochs = 4\nlr = 2e-3\n')
     run = tmp_path / "run"
-    res = cli("selfsup", "train", "--data", seq, "--out", run, "--config", conf, "--poses", "gt", "--size", "64x48")
+    res = cli("selfsup", "train", seq, "--out", run, "--config", conf, "--poses", "gt", "--size", "64x48")
     assert res.exit_code == 0, res.output
     assert "AbsRel" in res.output and json.loads((run / "run_config.json").read_text())["config"]["poses"] == "gt"
-    res = cli("selfsup", "train", "--data", seq, "--out", run, "--config", conf)
+    res = cli("selfsup", "train", seq, "--out", run, "--config", conf)
     assert res.exit_code == 2 and "already holds a run" in res.stderr
-    res = cli("selfsup", "predict", "--data", seq, "--run", run, "--name", "ss", "--split", "val")
+    res = cli("selfsup", "predict", seq, "--run", run, "--name", "ss", "--split", "val")
     assert res.exit_code == 0, res.output
     doc = json.loads((seq / "predictions" / "ss" / "predictions.json").read_text())
     assert doc["kind"] == "metric" and doc["frames"] == 6 and doc["source"]["poses"] == "gt"
-    res = cli("eval", seq, "--pred", "ss", "--mask", "tree", "--no-plots", "--out", tmp_path / "e.json")
+    res = cli("predictions", "eval", seq, "--pred", "ss", "--mask", "tree", "--no-plots", "--out", tmp_path / "e.json")
     assert res.exit_code == 0, res.output
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["frames"] == 6 and e["pooled"]["abs_rel"] < 0.3  # metric depth from the rendered poses
@@ -345,11 +345,11 @@ def test_configuration_file_and_one_line_errors(tmp_path):
 
 
 def test_cli_errors_are_one_line(seq, tmp_path, cli):
-    res = cli("selfsup", "train", "--data", seq, "--out", tmp_path / "r", "--size", "60x48")
+    res = cli("selfsup", "train", seq, "--out", tmp_path / "r", "--size", "60x48")
     assert res.exit_code == 2 and "--size" in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    res = cli("selfsup", "train", "--data", seq, "--out", tmp_path / "r", "--camera-set", "nope")
+    res = cli("selfsup", "train", seq, "--out", tmp_path / "r", "--camera-set", "nope")
     assert res.exit_code == 2 and "no sequences" in res.stderr
-    res = cli("selfsup", "predict", "--data", seq, "--run", tmp_path / "none", "--name", "x")
+    res = cli("selfsup", "predict", seq, "--run", tmp_path / "none", "--name", "x")
     assert res.exit_code == 2 and "not a selfsup run" in res.stderr
 
 

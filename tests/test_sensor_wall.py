@@ -120,7 +120,7 @@ def test_dataset_sensors_writes_previews_of_the_rendered_rig(wall_pairs, tmp_pat
         for f in pair:
             frames.write(src, f["meta"]["frame_id"], f["rgb"], f["depth"], f["labels"], f["meta"])
     data = _pack(src, tmp_path / "data", "wall")
-    res = cli("dataset", "sensors", data, "--sensor", "zed2i")
+    res = cli("predictions", "sensor", data, "--sensor", "zed2i")
     assert res.exit_code == 0, res.output
     ps = PredictionSet(data, "zed2i")
     lefts = [p[0]["meta"]["frame_id"] for p in wall_pairs]

@@ -359,7 +359,7 @@ def test_tree_stereo_through_the_cli(tree_dataset, cli):
     from orchardgen.trees import model
 
     data, ids = tree_dataset
-    res = cli("dataset", "sensors", data, "--sensor", "zed2i")
+    res = cli("predictions", "sensor", data, "--sensor", "zed2i")
     assert res.exit_code == 0, res.output
     assert "wrote prediction set zed2i" in res.stdout and "baseline 0.12 m" in res.stdout
     ps = PredictionSet(data, "zed2i")
@@ -387,7 +387,7 @@ def test_tree_stereo_through_the_cli(tree_dataset, cli):
 
     # eval reports coverage and the RMSE over measured pixels beside the all-pixel figures.
     out = data / "eval_zed2i.json"
-    res = cli("eval", data, "--pred", "zed2i", "--mask", "tree", "--no-plots", "--out", out)
+    res = cli("predictions", "eval", data, "--pred", "zed2i", "--mask", "tree", "--no-plots", "--out", out)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())["sensor"]
     assert doc["coverage_by_class"]["spur"]["coverage"] == pytest.approx(valid["spur"])
@@ -396,14 +396,14 @@ def test_tree_stereo_through_the_cli(tree_dataset, cli):
     assert "sensor zed2i: coverage" in res.stdout and "spur" in res.stdout
 
     # The same sensor as a named prediction set (seeded: identical), ToF beside it, compared on shared frames.
-    assert cli("predictions", "from-sensor", data, "--sensor", "zed2i", "--name", "zed2i_b").exit_code == 0
+    assert cli("predictions", "sensor", data, "--sensor", "zed2i", "--name", "zed2i_b").exit_code == 0
     [(_, z2)] = list(PredictionSet(data, "zed2i_b").iter_task("tiny_s0_000.bark_brown.rig"))
     assert np.array_equal(z, z2, equal_nan=True)
-    assert cli("predictions", "from-sensor", data, "--sensor", "azure_kinect_nfov", "--name", "tof").exit_code == 0
+    assert cli("predictions", "sensor", data, "--sensor", "azure_kinect_nfov", "--name", "tof").exit_code == 0
     tof_set = PredictionSet(data, "tof")
     assert tof_set.manifest["sensor"]["frames_measured"] == 2 and tof_set.manifest["missing"] == []
     out = data / "eval_vs.json"
-    res = cli("eval", data, "--pred", "zed2i", "--against", "tof", "--mask", "trunk", "--no-plots", "--out", out)
+    res = cli("predictions", "eval", data, "--pred", "zed2i", "--against", "tof", "--mask", "trunk", "--no-plots", "--out", out)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     assert doc["shared"]["frames_compared"] == 1 and "sensor" in doc["against"]
@@ -412,9 +412,9 @@ def test_tree_stereo_through_the_cli(tree_dataset, cli):
 
 def test_sensor_cli_errors(tree_dataset):
     data, _ = tree_dataset
-    res = run_process("dataset", "sensors", data, "--sensor", "kinect")
+    res = run_process("predictions", "sensor", data, "--sensor", "kinect")
     assert res.returncode == 2 and "--sensor: must be one of zed2i" in res.stderr
-    res = run_process("dataset", "sensors", data, "--sensor", "zed2i", "--param", "block_size=4")
+    res = run_process("predictions", "sensor", data, "--sensor", "zed2i", "--param", "block_size=4")
     assert res.returncode == 2 and res.stderr.strip().endswith("block_size: must be odd, got 4")
-    res = run_process("dataset", "sensors", data, "--sensor", "zed2i", "--split", "train")
+    res = run_process("predictions", "sensor", data, "--sensor", "zed2i", "--split", "train")
     assert res.returncode == 2 and "no shards match" in res.stderr

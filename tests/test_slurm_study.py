@@ -50,10 +50,10 @@ def _tables(out: Path) -> dict:
 def test_study_chain_cancel_and_rerun(slurm_cluster, slurm_ref, tmp_path):
     recipe = _recipe(tmp_path, slurm_ref)
     local = tmp_path / "local"
-    res = run_process("study", recipe, "--out", local)
+    res = run_process("study", "run", recipe, "--out", local)
     assert res.returncode == 0, res.stderr
     out = tmp_path / "slurm"
-    res = run_process("study", recipe, "--out", out, "--executor", "slurm", "--cpus-per-task", "1")
+    res = run_process("study", "run", recipe, "--out", out, "--executor", "slurm", "--cpus-per-task", "1")
     assert res.returncode == 0, res.stderr
     jobs = dict(reversed(line.split()) for line in res.stdout.splitlines() if re.match(r"^\d+  \S+$", line))
     assert len(jobs) == 15 and "tables" in jobs
@@ -63,7 +63,7 @@ def test_study_chain_cancel_and_rerun(slurm_cluster, slurm_ref, tmp_path):
     assert not (out / "tables" / "index.json").exists()
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / ".stamps").glob("*.json")}
     assert 6 <= len(stamps) < 15  # the SPUR chain and the TRUNK steps before the cancelled one
-    res = run_process("study", recipe, "--out", out, "--executor", "slurm", "--cpus-per-task", "1", "--wait",
+    res = run_process("study", "run", recipe, "--out", out, "--executor", "slurm", "--cpus-per-task", "1", "--wait",
                       timeout=600)
     assert res.returncode == 0, res.stderr + res.stdout
     resubmitted = [line.split()[1] for line in res.stdout.splitlines() if re.match(r"^\d+  \S+$", line)]

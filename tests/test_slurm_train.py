@@ -35,12 +35,12 @@ def test_submitted_training_is_preempted_requeued_and_resumes(slurm_cluster, slu
 
     cfg = tmp_path / "train.toml"
     cfg.write_text(CONFIG)
-    args = ["train", "--data", slurm_ref, "--config", cfg, "--init", "tiny", "--device", "cpu"]
+    args = ["da2", "train", slurm_ref, "--config", cfg, "--init", "tiny", "--device", "cpu"]
     base = tmp_path / "base"
     res = run_process(*args, "--out", base, env=ONE_THREAD)
     assert res.returncode == 0, res.stderr
     run = tmp_path / "run"
-    res = run_process("submit", "--cpus-per-task", "1", "--", *args, "--out", run, env=ONE_THREAD)
+    res = run_process("cluster", "submit", "--cpus-per-task", "1", "--", *args, "--out", run, env=ONE_THREAD)
     assert res.returncode == 0, res.stderr
     job = re.search(r"submitted job (\d+)", res.stdout).group(1)
     wait_until("the first checkpoint", lambda: (run / "latest" / "train_state.json").is_file(), poll=0.01)

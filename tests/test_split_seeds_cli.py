@@ -80,7 +80,7 @@ def test_fit_sweep_and_eval_on_each_seeds_trees(data, tmp_path):
 
         # eval with the seed scores the seed's validation trees only.
         e = tmp_path / f"eval_s{seed}.json"
-        _run("eval", d, "--pred", "synth", "--split-seed", seed, "--no-plots", "--out", e)
+        _run("predictions", "eval", d, "--pred", "synth", "--split-seed", seed, "--no-plots", "--out", e)
         ev = json.loads(e.read_text())
         assert ev["split_draw"] == doc["split_draw"]
         assert {i["frame_id"] for i in ev["images"]} <= {f for t in drawn["val"] for f in frames[t]}
@@ -99,7 +99,7 @@ def test_anchor_with_a_seed_and_position_ranges(data, tmp_path):
     seed = SEEDS[1]
     drawn = _drawn(d, seed)
     out = tmp_path / "anchor.json"
-    _run("anchor", "sweep", d, "--pred", "synth", "--split-seed", seed, "--camera-set", "front[1]",
+    _run("calibrate", "anchors", d, "--pred", "synth", "--split-seed", seed, "--camera-set", "front[1]",
          "--camera-set", "box_stereo", "--lambdas", "0,1", "--out", out)
     doc = json.loads(out.read_text())
     assert doc["split_draw"]["trees"] == drawn
@@ -108,17 +108,17 @@ def test_anchor_with_a_seed_and_position_ranges(data, tmp_path):
     res = run_process("calibrate", "fit", d, "--pred", "synth", "--split-seed", seed, "--split-trees", "1",
                       "--out", tmp_path / "x.json")
     assert res.returncode == 2 and "--split-trees" in res.stderr
-    res = run_process("eval", d, "--pred", "synth", "--val-fraction", "0.5", "--out", tmp_path / "y.json")
+    res = run_process("predictions", "eval", d, "--pred", "synth", "--val-fraction", "0.5", "--out", tmp_path / "y.json")
     assert res.returncode == 2 and "--val-fraction" in res.stderr and "only with --split-seed" in res.stderr
 
 
-@pytest.mark.parametrize("cmd", [("tile", "{d}", "--grids", "2"), ("predict", "--data", "{d}")])
+@pytest.mark.parametrize("cmd", [("predictions", "tile", "{d}", "--grids", "2"), ("predictions", "infer", "{d}")])
 def test_predict_and_tile_on_a_seeds_validation_trees(data, cmd):
-    """`predict` and `tile` take the same --split-seed: with --split val they cover exactly the seed's
+    """`predictions infer` and `tile` take the same --split-seed: with --split val they cover exactly the seed's
     validation trees, and the draw is recorded in the set's source."""
     d, frames = data
     seed = SEEDS[1]
-    name = f"{cmd[0]}_s{seed}"
+    name = f"{cmd[1]}_s{seed}"
     argv = [a.format(d=d) for a in cmd]
     _run(*argv, "--predictor", "test-luma", "--name", name, "--split", "val", "--split-seed", seed)
     doc = json.loads((d / "predictions" / name / "predictions.json").read_text())

@@ -57,7 +57,7 @@ def test_renamed_key_refused_by_every_reader(tmp_path, edit, needle):
 def test_cli_refuses_a_renamed_calibration_key(tmp_path):
     p = _written(tmp_path)
     _edit(p, lambda d: d.update(globl=d.pop("global")))
-    res = run_process("calibrate", "apply", tmp_path, "--calib", p, "--pred", "a", "--name", "b")
+    res = run_process("predictions", "calibrate", tmp_path, "--calib", p, "--pred", "a", "--name", "b")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("orchardgen: error: --calib: ") and "globl: unknown key" in lines[0]
@@ -102,7 +102,7 @@ def test_sweep_best_refused_by_fit_and_anchor(tmp_path):
     p = tmp_path / "best.json"
     p.write_text(json.dumps({"best": _sweep_best()["best"]}))  # an older best.json: no schema
     for args in (("calibrate", "fit", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "c.json"),
-                 ("anchor", "sweep", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "a.json")):
+                 ("calibrate", "anchors", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "a.json")):
         res = run_process(*args)
         lines = res.stderr.strip().splitlines()
         assert res.returncode == 2 and len(lines) == 1, res.stderr

@@ -91,12 +91,12 @@ def _mean_std(v):
 def test_micro_study_tables_match_runs(ref, tmp_path, cli):
     recipe = _recipe(tmp_path, ref, MICRO)
     out = tmp_path / "study"
-    dry = cli("study", recipe, "--out", out, "--dry-run")
+    dry = cli("study", "run", recipe, "--out", out, "--dry-run")
     assert dry.exit_code == 0, dry.output
     assert "train:SPUR:mode_anchor:s1" in dry.output and "estimated" in dry.output
     assert not out.exists() or not (out / ".stamps").exists()
     sets_before = sorted(p.name for p in (ref / "predictions").iterdir()) if (ref / "predictions").is_dir() else []
-    res = cli("study", recipe, "--out", out)
+    res = cli("study", "run", recipe, "--out", out)
     assert res.exit_code == 0, res.output
     tables = out / "tables"
     index = json.loads((tables / "index.json").read_text())
@@ -190,7 +190,7 @@ def test_micro_study_tables_match_runs(ref, tmp_path, cli):
     assert (out / "data" / "TRUNK" / "predictions" / "rf_calibrated_cnn_rgbd_p1_fusion_s0" / "predictions.json").is_file()
 
     # a rerun verifies everything and runs nothing
-    again = cli("study", recipe, "--out", out)
+    again = cli("study", "run", recipe, "--out", out)
     assert again.exit_code == 0 and " 0 steps run" in again.output
 
 
@@ -204,10 +204,10 @@ def _tables(out: Path) -> dict:
 def test_sigkill_rerun_skips_verified_steps(ref, tmp_path, cli):
     recipe = _recipe(tmp_path, ref, CHEAP, name="cheap")
     whole = tmp_path / "whole"
-    assert cli("study", recipe, "--out", whole).exit_code == 0
+    assert cli("study", "run", recipe, "--out", whole).exit_code == 0
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "study", str(recipe), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "study", "run", str(recipe), "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     stamps = out / ".stamps"
     deadline = time.time() + 90
@@ -222,7 +222,7 @@ def test_sigkill_rerun_skips_verified_steps(ref, tmp_path, cli):
     assert 6 <= len(before) < 50
     assert not (out / "tables" / "index.json").exists()
 
-    res = subprocess.run([sys.executable, "-m", "orchardgen.cli", "study", str(recipe), "--out", str(out)],
+    res = subprocess.run([sys.executable, "-m", "orchardgen.cli", "study", "run", str(recipe), "--out", str(out)],
                          cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     after = {p.name: p.stat().st_mtime_ns for p in stamps.glob("*.json")}
@@ -354,5 +354,5 @@ def test_slurm_executor_runs_each_step_as_a_job(ref, tmp_path, cli):
     assert [sid for sid, _ in jobs] == [s.id for s in steps]
     assert all(runner.verified(out, s) for s in steps)
     assert json.loads((out / "tables" / "index.json").read_text())["tables"]
-    again = cli("study", recipe, "--out", out)
+    again = cli("study", "run", recipe, "--out", out)
     assert again.exit_code == 0 and " 0 steps run" in again.output, again.output

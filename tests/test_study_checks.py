@@ -76,7 +76,7 @@ def test_out_must_not_be_hold_or_lie_inside_an_input_dataset(recipe, tmp_path):
 
 
 def test_the_cli_refuses_before_writing(recipe, tmp_path, cli):
-    res = cli("study", recipe(('predictor = "test-relative"', 'predictor = "nope"')), "--out", tmp_path / "out")
+    res = cli("study", "run", recipe(('predictor = "test-relative"', 'predictor = "nope"')), "--out", tmp_path / "out")
     assert res.exit_code == 2 and "models.rel.predictor" in res.stderr and not (tmp_path / "out").exists()
-    res = cli("study", recipe(), "--out", tmp_path / "out", "--seeds", "0,0")
+    res = cli("study", "run", recipe(), "--out", tmp_path / "out", "--seeds", "0,0")
     assert res.exit_code == 2 and "--seeds" in res.stderr and not (tmp_path / "out").exists()

@@ -205,11 +205,11 @@ def test_edge_mask_coverage_on_rendered_frames(ref, tmp_path):
             break
     print(f"edge mask > 0.5: signed {np.mean(signed):.4f}, abs {np.mean(absolute):.4f} of the pixels")
     assert np.mean(signed) < np.mean(absolute)
-    res = run_process("tile", ref, "--predictor", "test-luma", "--name", "t_abs", "--grids", "2", "--edge-mask", "abs",
+    res = run_process("predictions", "tile", ref, "--predictor", "test-luma", "--name", "t_abs", "--grids", "2", "--edge-mask", "abs",
                       "--split", "val")
     assert res.returncode == 0, res.stderr
     doc = json.loads((ref / "predictions" / "t_abs" / "predictions.json").read_text())
     assert doc["source"]["tiling"]["edge_mask"] == "abs"
     __import__("shutil").rmtree(ref / "predictions" / "t_abs")
-    res = run_process("tile", ref, "--predictor", "test-luma", "--name", "t_x", "--edge-mask", "sobel")
+    res = run_process("predictions", "tile", ref, "--predictor", "test-luma", "--name", "t_x", "--edge-mask", "sobel")
     assert res.returncode == 2

@@ -188,7 +188,7 @@ def test_lora_trainable_count_and_merged_equivalence():
 @pytest.mark.blender
 def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
     run = tmp_path / "run"
-    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", run)
+    res = run_process("da2", "train", ref, "--config", CONFIG, "--out", run)
     assert res.returncode == 0, res.stderr
     assert "NOT pretrained" in res.stdout
     for f in ("best/config.json", "best/model.safetensors", "best/orchardgen.json", "latest/model.safetensors",
@@ -197,18 +197,18 @@ def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
     assert list((run / "tb").iterdir())  # TensorBoard event files
     assert not list(run.rglob("*.bin")) and not list(run.rglob("*.pt"))  # safetensors, no pickle
     assert len(read_epochs(run)) == 2
-    res = run_process("predict", "--data", ref, "--run", run, "--name", "ft", "--split", "val", "--input-size", "56",
+    res = run_process("da2", "predict", ref, "--run", run, "--name", "ft", "--split", "val", "--input-size", "56",
                       env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"})
     assert res.returncode == 0, res.stderr
-    res = run_process("eval", ref, "--pred", "ft", "--mask", "trunk", "--no-plots", "--out", tmp_path / "e.json")
+    res = run_process("predictions", "eval", ref, "--pred", "ft", "--mask", "trunk", "--no-plots", "--out", tmp_path / "e.json")
     assert res.returncode == 0, res.stderr
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["frames"] > 0 and math.isfinite(e["pooled"]["rmse"])
     shutil_rm = __import__("shutil").rmtree
     shutil_rm(ref / "predictions" / "ft")
-    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", run)
+    res = run_process("da2", "train", ref, "--config", CONFIG, "--out", run)
     assert res.returncode == 2 and "already holds a run" in res.stderr
-    res = run_process("train", "--data", ref, "--config", CONFIG, "--out", tmp_path / "x", "--weights",
+    res = run_process("da2", "train", ref, "--config", CONFIG, "--out", tmp_path / "x", "--weights",
                       tmp_path / "missing")
     assert res.returncode == 2 and "missing: no such file or directory" in res.stderr
 
@@ -218,7 +218,7 @@ def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
 def test_ddp_two_process_gloo_smoke(ref, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "orchardgen.cli", "train", "--data", str(ref), "--config", str(CONFIG), "--out", str(run),
+           "-m", "orchardgen.cli", "da2", "train", str(ref), "--config", str(CONFIG), "--out", str(run),
            "--device", "cpu", "--max-steps", "2"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300,
                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})

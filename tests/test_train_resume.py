@@ -43,7 +43,7 @@ def setup(ref, tmp_path_factory, cli_module):
     cfg = d / "train.toml"
     cfg.write_text(CONFIG)
     base = d / "base"
-    res = cli_module("train", "--data", ref, "--config", cfg, "--out", base, "--init", "tiny", "--device", "cpu")
+    res = cli_module("da2", "train", ref, "--config", cfg, "--out", base, "--init", "tiny", "--device", "cpu")
     assert res.exit_code == 0, res.output
     return cfg, base
 
@@ -63,7 +63,7 @@ def cli_module():
 
 
 def start(ref, cfg, out, *extra):
-    return subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "train", "--data", str(ref), "--config",
+    return subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "da2", "train", str(ref), "--config",
                              str(cfg), "--out", str(out), "--init", "tiny", "--device", "cpu", *extra],
                             cwd=ROOT, env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -104,7 +104,7 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
     assert not (run / "summary.json").exists()  # it really was cut short
     d = run / "latest" if (run / "latest").is_dir() else run / ".old-latest"  # a kill between two renames
     assert json.loads((d / "train_state.json").read_text())["step"] < STEPS
-    res = cli_module("train", "--data", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
+    res = cli_module("da2", "train", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
                      "--resume")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)
@@ -126,7 +126,7 @@ def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tm
     summary = json.loads((run / "summary.json").read_text())
     state = json.loads((run / "latest" / "train_state.json").read_text())
     assert summary["stopped"] == "sigterm" and 1 <= state["step"] == summary["step"] < STEPS
-    res = cli_module("train", "--data", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
+    res = cli_module("da2", "train", ref, "--config", cfg, "--out", run, "--init", "tiny", "--device", "cpu",
                      "--resume")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)

@@ -149,17 +149,17 @@ def test_validate_names_stray_files_inside_a_dataset(data, cli):
 
 @pytest.mark.blender
 def test_successful_prediction_writes_leave_no_staging_folder(data):
-    res = run_process("predict", "--data", data, "--predictor", "test-luma", "--name", "p")
+    res = run_process("predictions", "infer", data, "--predictor", "test-luma", "--name", "p")
     assert res.returncode == 0, res.stderr
     assert not (data / "predictions" / ".staging~").exists()
 
 
 @pytest.mark.blender
-@pytest.mark.parametrize("args", [["dataset", "sensors", "{d}", "--sensor", "zed2i", "--camera-set", "front"],
-                                  ["predictions", "from-sensor", "{d}", "--sensor", "zed2i", "--name", "z",
+@pytest.mark.parametrize("args", [["predictions", "sensor", "{d}", "--sensor", "zed2i", "--camera-set", "front"],
+                                  ["predictions", "sensor", "{d}", "--sensor", "zed2i", "--name", "z",
                                    "--camera-set", "front"],
-                                  ["dataset", "sensors", "{d}", "--sensor", "zed2i", "--name", ""]],
-                         ids=["no-pairs", "from-sensor-no-pairs", "empty-name"])
+                                  ["predictions", "sensor", "{d}", "--sensor", "zed2i", "--name", ""]],
+                         ids=["no-pairs", "named-no-pairs", "empty-name"])
 def test_refused_sensor_runs_leave_nothing_in_predictions(data, args):
     res = run_process(*[a.format(d=data) for a in args])
     _one_line(res)
@@ -181,7 +181,7 @@ def test_sensors_refuse_a_stereo_shard_with_a_flipped_data_page_byte(data, colum
                                               if c in names and _chunk(p, c)[1] > 100)
     off, n = _chunk(p, col)
     _flip(p, off + n // 2)
-    res = run_process("dataset", "sensors", data, "--sensor", "zed2i")
+    res = run_process("predictions", "sensor", data, "--sensor", "zed2i")
     _one_line(res, p.name)
     assert not (data / "predictions").exists() or not any((data / "predictions").iterdir())
 
@@ -194,7 +194,7 @@ def test_sensors_refuse_a_shard_whose_bytes_differ_from_the_manifest(data):
     p = data / e["path"]
     with open(p, "ab") as f:
         f.write(b"\0")
-    res = run_process("dataset", "sensors", data, "--sensor", "zed2i")
+    res = run_process("predictions", "sensor", data, "--sensor", "zed2i")
     _one_line(res, p.name)
 
 
@@ -258,7 +258,7 @@ def _commands(cmd, path=()):
 
 
 #: The study command's options belong to the study's up-front checks (issue 33 item 4).
-ITEM_4 = {("study",)}
+ITEM_4 = {("study", "run")}
 
 
 def test_every_numeric_option_has_a_range():
@@ -306,7 +306,7 @@ def test_sensor_parameters_out_of_range_are_refused(param):
 
 
 def test_sensor_run_refuses_out_of_range_before_reading(tmp_path):
-    res = run_process("dataset", "sensors", tmp_path / "nothing", "--sensor", "zed2i", "--param",
+    res = run_process("predictions", "sensor", tmp_path / "nothing", "--sensor", "zed2i", "--param",
                       "native_focal_px=1e9")
     _one_line(res, "native_focal_px")
 
@@ -403,7 +403,7 @@ targets = [[0.0, 0.0, 0.62]]
 def test_unicode_digit_names_and_numbers_are_one_line_errors(tmp_path):
     (tmp_path / "u.toml").write_text(SCENE_U)
     tree = ROOT / "trees" / "tiny_s0_000.json"
-    _one_line(run_process("render", "--recipe", tmp_path / "u.toml", "--tree", tree, "--out", tmp_path / "o"),
+    _one_line(run_process("scene", "render", "--recipe", tmp_path / "u.toml", "--tree", tree, "--out", tmp_path / "o"),
               "camera_sets")
     rec = ROOT / "tests" / "data" / "tiny_dataset.toml"
     _one_line(run_process("dataset", "build", rec, "--out", tmp_path / "d", env={"SLURM_ARRAY_TASK_ID": "²"}),
@@ -445,7 +445,7 @@ def test_a_sensor_below_its_native_resolution_is_simulated_at_its_smallest_mode(
     from orchardgen.sensors import presets
 
     assert presets.PRESETS["zed2i"].smallest_mode == (672, 376)
-    res = run_process("dataset", "sensors", data, "--sensor", "zed2i", *extra)
+    res = run_process("predictions", "sensor", data, "--sensor", "zed2i", *extra)
     assert res.returncode == 0, res.stderr
     ps = PredictionSet(data, "zed2i")
     rig = ps.manifest["sensor"]["rigs"][0]

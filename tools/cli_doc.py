@@ -1,4 +1,5 @@
-"""Write docs/cli.md: every orchardgen command in one table, from the click tree itself.
+"""Write docs/cli.md: the grammar, then every orchardgen command in one table grouped as `--help` lists them, from
+the click tree itself.
 
     python tools/cli_doc.py            # rewrite docs/cli.md
     python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/test_docs.py)
@@ -31,16 +32,31 @@ def usage(path, cmd) -> str:
     return " ".join(x for x in ("orchardgen", *path, args, required) if x)
 
 
+GRAMMAR = """\
+The command line reads as `orchardgen NOUN VERB [DATA] [options]`: a group names the thing (trees, a scene,
+a dataset, prediction sets, a calibration, a learner, the study, the cluster), its command says what to do
+with it. A command that reads a dataset takes the dataset directory as its first argument, `DATA` (never an
+option); commands that create one (`dataset plan`, `build`, `submit`) take a recipe and `--out`. The torch
+stages (`predictions infer` and `tile`, `da2`, `refine`, `selfsup`) take `--device auto|cpu|cuda|cuda:N|mps`
+(default `auto`: CUDA when available); Blender renders (`scene render`, `dataset build`) take
+`--render-device auto|cpu|cuda|optix|hip`. `--jobs N` is always a number of parallel worker processes, and
+`--name` always the name of the prediction set a command writes."""
+
+
 def table() -> str:
     from orchardgen.cli import cli
 
-    lines = ["# Every command", "",
+    lines = ["# Every command", "", GRAMMAR, "",
              "Generated from the command line itself by `python tools/cli_doc.py` (a test checks it is current).",
              "Each command's `--help` has its options; the topic pages in this folder explain them.", "",
-             "| command | what it does |", "|---|---|"]
+             "| group | command | what it does |", "|---|---|---|"]
+    seen = set()
     for path, cmd in commands(cli):
         what = (cmd.get_short_help_str(limit=150) or "").replace("|", "\\|")
-        lines.append(f"| `{usage(path, cmd).replace('|', chr(92) + '|')}` | {what} |")
+        group = "" if path[0] in seen else \
+            f"**{path[0]}**: {cli.get_command(None, path[0]).get_short_help_str(limit=80)}"
+        seen.add(path[0])
+        lines.append(f"| {group} | `{usage(path, cmd).replace('|', chr(92) + '|')}` | {what} |")
     return "\n".join(lines) + "\n"
 
 

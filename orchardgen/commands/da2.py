@@ -101,7 +101,7 @@ def train_cmd(data, config_path, out, weights, checkpoint_kind, init, resume, ma
 
 @group.command("predict")
 @data_argument
-@click.option("--run", "run_dir", required=True, help="A da2 train run directory (its best checkpoint).")
+@click.option("--run", "run_dir", metavar="RUN", required=True, help="A da2 train run directory (its best checkpoint).")
 @run_options
 def predict_cmd(data, run_dir, name, input_size, split, device, split_seed, split_trees, val_fraction) -> None:
     """Whole-frame inference of a DA2 training run into a prediction set (for calibrate and eval)."""

@@ -124,7 +124,7 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
 
 @group.command("predict")
 @data_argument
-@click.option("--run", "run_dir", required=True)
+@click.option("--run", "run_dir", metavar="RUN", required=True)
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--split", help="Only this split.")
 @click.option("--score-at", type=click.Choice(choices_of(RefineConfig, "score_at")),

@@ -95,7 +95,7 @@ def train_cmd(data, out, config_path, poses, cmoga, size, camera_sets, epochs, b
 
 @group.command("predict")
 @data_argument
-@click.option("--run", "run_dir", required=True, help="A selfsup training run.")
+@click.option("--run", "run_dir", metavar="RUN", required=True, help="A selfsup training run.")
 @click.option("--name", required=True, help="Name of the new prediction set.")
 @click.option("--split", help="Only this split.")
 @click.option("--scale", type=click.Choice(["none", "median"]), default="none", show_default=True,

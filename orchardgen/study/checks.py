@@ -99,7 +99,8 @@ def _check_recipe(rec) -> None:
                              f" (built in: {', '.join(predictor.BUILTIN)}; or da2-*)")
     ft, rf, an = rec.finetune, rec.refine, rec.anchor
     if ft.enabled:
-        _exists(rec, ft.config, "finetune.config")
+        if ft.config is not None:
+            _exists(rec, ft.config, "finetune.config")
         if ft.init != "tiny":
             _exists(rec, ft.init, "finetune.init")
         for c in ft.compositions:

@@ -28,12 +28,12 @@ def _stopped(summary: dict) -> dict:
 
 def finetune_config(path, *, seed: int, box_mode: str, camera_sets, init_tiny: bool, split: SplitDraw,
                     overrides: dict):
-    """The training configuration ``path`` with the study's settings: box mode, composition, seed, tree split,
+    """The training configuration ``path`` (None: the built-in values) with the study's settings: box mode, composition, seed, tree split,
     ``overrides`` (field → value; None: the file's)."""
     from orchardgen.config import override
     from orchardgen.train import config as configs
 
-    cfg = configs.load(path)
+    cfg = configs.load(path) if path else configs.TrainConfig()
     given = {"box_mode": ("finetune.box_modes", box_mode), "seed": ("seeds", seed),
              "camera_sets": ("finetune.compositions.camera_sets", None if camera_sets is None else list(camera_sets))}
     given.update({k: (f"finetune.{k}", v) for k, v in overrides.items()})

@@ -97,7 +97,8 @@ class Composition:
 class Finetune:
     enabled: bool = opt(True)
     datasets: list[str] = opt(["SPUR"])
-    config: str = opt("../configs/train_default.toml", doc="base training configuration (relative to the recipe)")
+    config: str | None = opt(None, doc="base training configuration (relative to the recipe; default: the built-in"
+                                       " values, those configs/train_default.toml documents)")
     init: str = opt("tiny", doc="tiny (random, NOT PRETRAINED) or a DA2 directory / .pth (make study WEIGHTS=)")
     box_modes: list[str] = opt(["none", "union", "weighted", "balanced", "anchor"], choices=BOX_MODES)
     compositions: tuple[Composition, ...] = opt(())

@@ -178,7 +178,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                 meta = {"dataset": label, "group": group, "variant": vname, "box_mode": bm,
                         "camera_sets": sets, "seed": seed, "init": ft.init, "run": str(run)}
                 tid = f"train:{label}:{group}_{vname}:s{seed}"
-                cfg = learners.finetune_config(rec.path(ft.config), seed=seed, box_mode=bm, camera_sets=sets,
+                cfg = learners.finetune_config(ft.config and rec.path(ft.config), seed=seed, box_mode=bm, camera_sets=sets,
                                                init_tiny=tiny, split=draw(seed), overrides=sizes)
                 add(Step(tid, "train", learners.FineTuneJob(ds, str(run), cfg, None if tiny else rec.path(ft.init)),
                          [str(run / "summary.json"), str(run / "best")], [first[label]],
