@@ -5,7 +5,8 @@ from __future__ import annotations
 import click
 
 from orchardgen.commands import group as command_group
-from orchardgen.commands.types import count, data_argument, from_field, parse_size, split_options
+from orchardgen.commands.types import count, data_argument, from_field, parse_size, split_options, torch_device, \
+    torch_device_option
 from orchardgen.config import choices_of, override
 from orchardgen.errors import InputError
 from orchardgen.refine.config import RefineConfig
@@ -77,9 +78,10 @@ CONFIG_HELP = "A refiner configuration (configs/refine_default.toml documents ev
 @click.option("--overwrite", is_flag=True, help="Replace the run in --out (its files are removed first).")
 @click.option("--max-steps", type=count(1))
 @split_options("RUN/run_config.json and RUN/summary.json (split_draw); --resume keeps the run's")
+@torch_device_option
 def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, residual, size, dino, target, epochs,
               patience, lr, seed, calib, force, score_at, resume, overwrite, max_steps, split_seed, split_trees,
-              val_fraction) -> None:
+              val_fraction, device) -> None:
     """Train a refiner (SiLog summed over the views; Adam or AdamW with warm-up, clipping, early stopping).
     The trainable and frozen parameter counts are printed when it starts and kept in RUN/run_config.json.
 
@@ -109,10 +111,11 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
         from orchardgen.depth.provenance import check_provenance
 
         check_provenance(cfg.calib_doc(), data, pred, force, where=f"--calib: {cfg.calib}")
+    device = torch_device(device)  # before an old run is removed
     if overwrite:
         refine_train.clear_run(out)
     s = refine_train.train(data, cfg, out, resume=resume, max_steps=max_steps,
-                           split_draw=_draw(split_seed, split_trees, val_fraction))
+                           split_draw=_draw(split_seed, split_trees, val_fraction), device=device)
     best = s["best_value"]
     best = "none" if best is None else f"{best:.4f} (epoch {s['best_epoch']})"
     click.echo(f"{s['stopped']}: {s['step']} steps; best validation {s['select']} {best}"
@@ -132,7 +135,8 @@ def train_cmd(data, pred, out, config_path, model, arch, inputs, pairs, fusion, 
 @click.option("--force", is_flag=True, help="Use the run's calib.json even if made from another dataset or"
               " prediction set (warning).")
 @split_options("the set's source (split_draw); default: the run's own split")
-def predict_cmd(run_dir, data, name, split, score_at, force, split_seed, split_trees, val_fraction) -> None:
+@torch_device_option
+def predict_cmd(data, run_dir, name, split, score_at, force, split_seed, split_trees, val_fraction, device) -> None:
     """Refined depth of every view that has a stereo group, as a prediction set (for eval), at the frames'
     size (nearest upsampling); reports each split's RMSE on the run's target mask (--score-at). A run
     trained with --calib applies it again, its provenance checked against DATA."""
@@ -143,7 +147,8 @@ def predict_cmd(run_dir, data, name, split, score_at, force, split_seed, split_t
         from orchardgen.depth.provenance import check_provenance
 
         check_provenance(cfg.calib_doc(), data, cfg.pred, force, where=f"--run: {run_dir}: calib {cfg.calib}")
-    doc = predict(run_dir, data, name, split, score_at, _draw(split_seed, split_trees, val_fraction))
+    doc = predict(run_dir, data, name, split, score_at, _draw(split_seed, split_trees, val_fraction),
+                  torch_device(device))
     click.echo(f"wrote prediction set {name}: {doc['frames']} frames")
     for sp, r in doc["refine_score"].items():
         if not r["frames"]:
@@ -190,8 +195,10 @@ def _list(text, cast, what):
               " only predict again.")
 @click.option("--overwrite", is_flag=True, help="Replace the sweep's runs.")
 @split_options("every run and sweep.json's rows (split_draw)")
+@torch_device_option
 def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions, seeds, epochs, patience, lr, size,
-              dino, calib, force, target, score_at, resume, overwrite, split_seed, split_trees, val_fraction) -> None:
+              dino, calib, force, target, score_at, resume, overwrite, split_seed, split_trees, val_fraction,
+              device) -> None:
     """The ablation grid over seeds: validation RMSE per view and pooled per configuration (like the paper's
     Table 15). --arch, --lr, --epochs, --patience, --size, --dino and --calib reach every run (its
     run_config.json); a grid with a DINOv2 refiner on the tiny random encoder says NOT PRETRAINED in its table.
@@ -231,7 +238,7 @@ def sweep_cmd(data, pred, out, config_path, models, arch, inputs, pairs, fusions
     try:
         rows = sweeps.sweep(data, out, base, axes["model"][1], axes["inputs"][1], axes["pairs"][1],
                             tuple(fus) if fus else None, axes["seed"][1], resume=resume, overwrite=overwrite,
-                            split_draw=_draw(split_seed, split_trees, val_fraction))
+                            split_draw=_draw(split_seed, split_trees, val_fraction), device=torch_device(device))
     except sweeps.StoppedBySignal as stop:
         logging.getLogger("orchardgen.refine").warning(str(stop))
         raise SystemExit(EXIT_RESUMABLE) from None

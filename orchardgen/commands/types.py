@@ -188,6 +188,9 @@ class TorchDevice(click.ParamType):
 
     name = "auto|cpu|cuda|cuda:N|mps"
 
+    def get_metavar(self, param, ctx=None) -> str:
+        return f"[{self.name}]"
+
     def convert(self, value, param, ctx):
         v = str(value).strip().lower()
         if v in ("auto", "cpu", "cuda", "mps") or (v.startswith("cuda:") and v[5:].isdigit()):

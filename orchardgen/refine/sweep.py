@@ -48,10 +48,12 @@ def _stats(values: list[float]) -> tuple[float, float]:
 
 
 def sweep(data_dir, out_dir, base: RefineConfig, models=None, inputs=None, pairs=None, fusions=None,
-          seeds=None, *, resume: bool = False, overwrite: bool = False, split_draw: dict | None = None) -> list[dict]:
+          seeds=None, *, resume: bool = False, overwrite: bool = False, split_draw: dict | None = None,
+          device: str = "cpu") -> list[dict]:
     """Train every (model, inputs, pairs, fusion) × seed from ``base`` (an axis left None: ``base``'s value),
     predict the validation split and score it on ``base.target``'s mask at ``base.score_at``. ``split_draw``:
-    the trees re-drawn at read time for every run (``split_seed``, ...; recorded in each row, ``split_draw``)."""
+    the trees re-drawn at read time for every run (``split_seed``, ...; recorded in each row, ``split_draw``);
+    ``device``: where every run trains and predicts."""
     models, inputs = models or (base.model,), inputs or (base.inputs,)
     pairs, fusions, seeds = pairs or (base.pairs,), fusions or (base.fusion,), seeds or (base.seed,)
     pred, mask, score_at = base.pred, base.target, base.score_at
@@ -66,10 +68,11 @@ def sweep(data_dir, out_dir, base: RefineConfig, models=None, inputs=None, pairs
             if overwrite or (resume and holds_run(run) and not _resumable(run)):
                 clear_run(run)  # (resume: killed before its first checkpoint, nothing to continue)
             s = train(data_dir, cfg, run, resume=resume and _resumable(run),  # a finished run: nothing to do
-                      split_draw=split_draw)
+                      split_draw=split_draw, device=device)
             if s["stopped"] == "sigterm":
                 raise StoppedBySignal(run)
-            doc = predict(run, data_dir, f"{pred}.refine.{tag}.s{seed}", cfg.val_split, score_at, split_draw)
+            doc = predict(run, data_dir, f"{pred}.refine.{tag}.s{seed}", cfg.val_split, score_at, split_draw,
+                          device)
             score = doc["refine_score"][cfg.val_split]
             per_view.append(score["rmse_per_view"])
             pooled.append(score["rmse_pooled"])

@@ -82,19 +82,20 @@ def lr_at(cfg: RefineConfig, step: int, steps_per_epoch: int) -> float:
     return cfg.lr * min(1.0, (step + 1) / max(cfg.warmup_length(steps_per_epoch), 1))
 
 
-def _tensors(g):
-    rgb = torch.from_numpy(g["rgb"][None]).float()
-    d = torch.from_numpy(g["depth_in"][None]).float()
-    gt = torch.from_numpy(g["gt"][None]).float()
+def _tensors(g, device="cpu"):
+    rgb = torch.from_numpy(g["rgb"][None]).float().to(device)
+    d = torch.from_numpy(g["depth_in"][None]).float().to(device)
+    gt = torch.from_numpy(g["gt"][None]).float().to(device)
     return rgb, d, gt
 
 
-def _batch(groups: list[dict]):
-    """A batch of view groups (same views and size): rgb, depth, gt tensors (B, V, ...) and masks (B, V, 4, H, W)."""
+def _batch(groups: list[dict], device="cpu"):
+    """A batch of view groups (same views and size): rgb, depth, gt tensors (B, V, ...) on ``device`` and masks
+    (B, V, 4, H, W)."""
     if len(groups) == 1:  # one group: its (V, 4, H, W) masks, the loss as it always was
-        return (*_tensors(groups[0]), groups[0]["masks"])
+        return (*_tensors(groups[0], device), groups[0]["masks"])
     stack = [np.stack([g[k] for g in groups]) for k in ("rgb", "depth_in", "gt")]
-    return (*(torch.from_numpy(a).float() for a in stack), np.stack([g["masks"] for g in groups]))
+    return (*(torch.from_numpy(a).float().to(device) for a in stack), np.stack([g["masks"] for g in groups]))
 
 
 def group_loss(out, gt, masks, cfg: RefineConfig):
@@ -103,7 +104,7 @@ def group_loss(out, gt, masks, cfg: RefineConfig):
     t = MASK_NAMES.index(cfg.target)
     if masks.ndim == 5:
         return sum(group_loss(out[b:b + 1], gt[b:b + 1], masks[b], cfg) for b in range(len(masks))) / len(masks)
-    m = torch.from_numpy(masks[None, :, t]) & (gt >= cfg.depth_range[0]) & (gt <= cfg.depth_range[1])
+    m = torch.from_numpy(masks[None, :, t]).to(gt.device) & (gt >= cfg.depth_range[0]) & (gt <= cfg.depth_range[1])
     return sum(silog(out[:, v], gt[:, v], m[:, v]) for v in range(out.shape[1]))
 
 
@@ -148,10 +149,10 @@ def validate(model, data, cfg: RefineConfig, entries=None) -> dict:
         for g in view_groups(data, cfg.val_split, cfg.pred, cfg.pairs, (cfg.width, cfg.height),
                              data.calib if isinstance(data, RefineInput) else cfg.calibration(), entries=entries,
                              full=cfg.score_at == "full"):
-            rgb, d, gt = _tensors(g)
+            rgb, d, gt = _tensors(g, _device_of(model))
             out = model(rgb, d)
             losses.append(float(group_loss(out, gt, g["masks"], cfg)))
-            score_target(acc, out[0, 0].numpy(), g, cfg.target, cfg.score_at)
+            score_target(acc, out[0, 0].cpu().numpy(), g, cfg.target, cfg.score_at)
     model.train()
     return {"val_loss": float(np.mean(losses)) if losses else float("nan"),
             **score_doc(acc, cfg.score_at, cfg.target, "val_")}
@@ -186,8 +187,9 @@ class RefineLearner(Learner):
     log = log
     resumable = RESUMABLE_CHANGES
 
-    def __init__(self, model, opt, cfg: RefineConfig, params, plan, source, val_entries):
+    def __init__(self, model, opt, cfg: RefineConfig, params, plan, source, val_entries, device="cpu"):
         super().__init__(model, opt, cfg)
+        self.device = device
         self.select_key = SELECT[cfg.select]
         self.params, self.plan, self.source, self.val_entries = params, plan, source, val_entries
         self.n_groups = len(plan)
@@ -211,7 +213,7 @@ class RefineLearner(Learner):
         cfg = self.cfg
         for group in self.opt.param_groups:  # linear warm-up
             group["lr"] = lr_at(cfg, state.step, self.spe)
-        rgb, d, gt, masks = _batch(groups)
+        rgb, d, gt, masks = _batch(groups, self.device)
         loss = group_loss(self.model(rgb, d), gt, masks, cfg)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -229,12 +231,13 @@ class RefineLearner(Learner):
 
 
 def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps: int | None = None,
-          split_draw: dict | None = None) -> dict:
+          split_draw: dict | None = None, device: str = "cpu") -> dict:
     """Train; returns the summary (also RUN/summary.json). ``max_steps``: stop after that many optimizer
     steps of this call (with a latest checkpoint). SIGTERM stops the run at the end of the current step after
     saving ``latest/``: the summary says ``stopped = "sigterm"``. ``split_draw``: the trees re-drawn at read
     time (``split_seed``, ``split_trees``, ``val_fraction``: :func:`orchardgen.dataset.select.split_entries`),
-    recorded in ``run_config.json`` and the summary (``split_draw``); a resumed run keeps its draw."""
+    recorded in ``run_config.json`` and the summary (``split_draw``); a resumed run keeps its draw. ``device``:
+    the torch device the model trains on (a resolved ``--device``: cpu, cuda, cuda:N, mps)."""
     from orchardgen.dataset.select import split_entries
 
     cfg.check()
@@ -257,7 +260,7 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
                          f" {draw['trees']}; resume with the run's"
                          " --split-seed options or use --overwrite")
     torch.manual_seed(cfg.seed)
-    model = build(cfg)
+    model = build(cfg).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     counts = parameter_counts(model)
     log.info(f"refiner {cfg.arch} {cfg.model} ({cfg.inputs}, {2 * cfg.pairs} views, fusion"
@@ -269,7 +272,8 @@ def train(data_dir, cfg: RefineConfig, run_dir, resume: bool = False, max_steps:
     if len(plan) == 0:
         raise InputError(f"{data_dir}: no stereo groups of {cfg.pairs} pair(s) with predictions {cfg.pred!r}"
                          f" in split {cfg.train_split!r}")
-    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, source, by_split[cfg.val_split])
+    learner = RefineLearner(model, make_optimizer(cfg, params), cfg, params, plan, source, by_split[cfg.val_split],
+                            device)
     fit.start(run, learner, asdict(cfg), data_dir, {"split_draw": draw, "parameters": counts}, resume)
     model.train()
     state, reason = fit.fit(learner, run, resume=resume, max_steps=max_steps)
@@ -286,18 +290,23 @@ def run_config(run_dir) -> RefineConfig:
     return from_run(dict(doc.config), f"--run: {Path(run_dir) / runs.CONFIG}")
 
 
-def load_run(run_dir):
+def load_run(run_dir, device: str = "cpu"):
     from safetensors.torch import load_file
 
     run = Path(run_dir)
     cfg = run_config(run)
     model = build(cfg)
     model.load_state_dict(load_file(str(runs.weights(run))))
-    return model.eval(), cfg
+    return model.to(device).eval(), cfg
+
+
+def _device_of(model) -> torch.device:
+    """Where ``model``'s parameters are."""
+    return next(model.parameters()).device
 
 
 def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: str | None = None,
-            split_draw: dict | None = None) -> dict:
+            split_draw: dict | None = None, device: str = "cpu") -> dict:
     """Refined depth of every target view that has a group, as a metric prediction set at the frames' size
     (the refined map upsampled by nearest neighbour). The returned manifest's ``refine_score`` holds each
     split's score on the run's target mask at ``score_at`` (default: the run's). The splits are the run's
@@ -309,7 +318,7 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
     from orchardgen.learn.predict import write_set
     from orchardgen.refine.config import SCORE_AT
 
-    model, cfg = load_run(run_dir)
+    model, cfg = load_run(run_dir, device)
     score_at = score_at or cfg.score_at
     if score_at not in SCORE_AT:
         raise InputError(f"--score-at: must be one of {', '.join(SCORE_AT)}, got {score_at!r}")
@@ -341,9 +350,9 @@ def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: st
                                      entries=[e], full=score_at == "full"):
                     if g["frame_ids"][0] in out:
                         continue
-                    rgb, d, _ = _tensors(g)
+                    rgb, d, _ = _tensors(g, device)
                     with torch.no_grad():
-                        pred = model(rgb, d)[0, 0].numpy()
+                        pred = model(rgb, d)[0, 0].cpu().numpy()
                     score_target(acc, pred, g, cfg.target, score_at)
                     W, H = sizes[g["frame_ids"][0]]
                     out[g["frame_ids"][0]] = cv2.resize(pred, (W, H), interpolation=cv2.INTER_NEAREST)
