@@ -111,10 +111,9 @@ def test_sigkill_after_first_checkpoint_then_resume_is_bit_equal(ref, setup, cli
 
 
 def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tmp_path):
-    from orchardgen.commands.train import EXIT_RESUMABLE
-    from orchardgen import vocab
+    from orchardgen.vocab import EXIT_RESUMABLE
 
-    assert EXIT_RESUMABLE == vocab.EXIT_RESUMABLE == 75
+    assert EXIT_RESUMABLE == 75
     cfg, base = setup
     run = tmp_path / "termed"
     proc = start(ref, cfg, run)
@@ -130,7 +129,7 @@ def test_sigterm_saves_exits_75_and_resumes_bit_equal(ref, setup, cli_module, tm
                      "--resume")
     assert res.exit_code == 0, res.output
     assert_same_run(base, run)
-    assert "75" in cli_module("train", "--help").output
+    assert "75" in cli_module("da2", "train", "--help").output
 
 
 def test_history_and_selection_on_rmse(setup):
