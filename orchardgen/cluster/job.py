@@ -4,7 +4,7 @@ that saved ``latest/``) while its job is still running and within its time limit
 (:func:`orchardgen.cluster.scheduler.requeue_this_job`). The requeued job runs the same command, which resumes.
 
     python -m orchardgen.cluster.job dataset build RECIPE --out DATA --num-tasks N     # the sbatch scripts
-    orchardgen.cluster.job.run_for_submitit(["train", ...])                            # submitit's jobs
+    orchardgen.cluster.job.run_for_submitit(["da2", "train", ...])                     # submitit's jobs
 
 The commands of one job route are the same for both routes, so they requeue and resume the same way."""
 
