@@ -119,7 +119,7 @@ def test_one_nan_pixel_in_three_is_counted_and_scored_at_the_floor(rdata, tmp_pa
     assert row["val_rmse_pooled"] == pytest.approx(pooled, rel=1e-5)
     assert row["val_rmse_per_image"] == pytest.approx(per_image, rel=1e-5)
 
-    # calibrate apply keeps them non-finite and counts them; eval scores them at the floor.
+    # predictions calibrate keeps them non-finite and counts them; predictions eval scores them at the floor.
     res = run_process("predictions", "calibrate", d, "--calib", out, "--pred", "nan3", "--name", "nan3_cal")
     assert res.returncode == 0, res.stderr
     man = json.loads((d / "predictions" / "nan3_cal" / "predictions.json").read_text())
@@ -132,7 +132,7 @@ def test_one_nan_pixel_in_three_is_counted_and_scored_at_the_floor(rdata, tmp_pa
     assert e["pooled"]["rmse"] == pytest.approx(pooled, rel=1e-5)
     assert e["per_image"]["rmse"] == pytest.approx(per_image, rel=1e-5)
 
-    # anchor sweep: the strategies are scored the same way.
+    # calibrate anchors: the strategies are scored the same way.
     res = run_process("calibrate", "anchors", d, "--pred", "nan3", "--camera-set", "box_stereo", "--out",
                       tmp_path / "a.json")
     assert res.returncode == 0, res.stderr

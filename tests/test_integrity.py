@@ -156,7 +156,7 @@ def test_set_names_and_manifest_task_ids_cannot_leave_the_folder(data, tmp_path)
     with pytest.raises(InputError, match=r"files\[0\]\.task_id"):
         PredictionSet(data, "p")
     # Every prediction-set writer goes through Writer.write_task: a dataset manifest naming ../../../x stops
-    # `predict` with a one-line error and writes nothing outside DATA.
+    # `predictions infer` with a one-line error and writes nothing outside DATA.
     dj = data / "dataset.json"
     doc = json.loads(dj.read_text())
     doc["shards"][0]["task_id"] = "../../../x"

@@ -1,4 +1,4 @@
-"""Split seeds at read time in calibrate fit, calibrate sweep, anchor sweep and eval (#16): each seed's
+"""Split seeds at read time in calibrate fit, calibrate sweep, calibrate anchors and predictions eval (#16): each seed's
 train trees are fitted on, its validation trees scored, the draw recorded in the output; reruns agree."""
 
 import json
