@@ -1,20 +1,17 @@
-"""The ``slurm_cluster`` fixture: a one-node SLURM cluster for the whole test run (tools/slurm_local.py, the same
-code as `make slurm-up`), with ``SLURM_CONF`` pointing at it for the tests and the processes they start. Tests
-that use it are marked ``slurm``; without the packages (or without root, which the daemons need here) they
-skip, naming what is missing."""
+"""Fixtures of the e2e tests. ``slurm_cluster``: a one-node SLURM cluster for the whole test run
+(tools/slurm_local.py, the same code as `make slurm-up`), with ``SLURM_CONF`` pointing at it for the tests and the
+processes they start. Tests that use it are marked ``slurm``; without the packages (or without root, which the
+daemons need here) they skip, naming what is missing. ``slurm_ref``/``long_ref``: the local builds the SLURM
+routes must reproduce. ``inputs``: the refiners' input prediction set on the session ``ref`` dataset."""
 
 import os
-import subprocess
-import sys
-from pathlib import Path
+import shutil
 
+import numpy as np
 import pytest
 
+from tests.helpers.slurm import LONG, RECIPE, build_local
 from tools import slurm_local
-
-DATA = Path(__file__).resolve().parent / "data"
-RECIPE = DATA / "slurm_dataset.toml"  # 4 GT-only tasks of 2 frames
-LONG = DATA / "slurm_long.toml"  # 1 task of 80 frames
 
 
 @pytest.fixture(scope="session")
@@ -35,22 +32,31 @@ def slurm_cluster(tmp_path_factory):
         slurm_local.stop(d)
 
 
-def _local(tmp_path_factory, recipe, name):
-    """A local build with one CPU per task, as the jobs get (the thread count is recorded in every frame)."""
-    out = tmp_path_factory.mktemp(name) / "data"
-    res = subprocess.run([sys.executable, "-m", "orchardgen.cli", "dataset", "build", str(recipe), "--out", str(out)],
-                         capture_output=True, text=True, env={**os.environ, "SLURM_CPUS_PER_TASK": "1"})
-    assert res.returncode == 0, res.stderr
-    return out
-
-
 @pytest.fixture(scope="session")
 def slurm_ref(tmp_path_factory):
     """tests/data/slurm_dataset.toml built locally: what every SLURM route must reproduce byte for byte."""
-    return _local(tmp_path_factory, RECIPE, "slurm_ref")
+    return build_local(tmp_path_factory.mktemp("slurm_ref") / "data", RECIPE)
 
 
 @pytest.fixture(scope="session")
 def long_ref(tmp_path_factory):
     """tests/data/slurm_long.toml built locally, uninterrupted."""
-    return _local(tmp_path_factory, LONG, "long_ref")
+    return build_local(tmp_path_factory.mktemp("long_ref") / "data", LONG)
+
+
+@pytest.fixture(scope="module")
+def inputs(ref):
+    """A noisy, biased metric input set (``refine_resume_in``) for every frame of the tiny dataset."""
+    from orchardgen import dataset
+    from orchardgen.depth.predictions import Writer
+
+    name = "refine_resume_in"
+    ds = dataset.open(ref)
+    rng = np.random.default_rng(0)
+    with Writer(ref, name, "metric", {"test": True}) as w:
+        for e in ds.shards:
+            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
+                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
+        w.finish([], [])
+    yield name
+    shutil.rmtree(ref / "predictions" / name, ignore_errors=True)

@@ -23,7 +23,7 @@ from orchardgen.dataset import build as builds
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
 from orchardgen.errors import InputError
-from tests.conftest import DATA, ROOT, TINY, run_process
+from tests.helpers import DATA, ROOT, TINY, run_process
 
 RECIPE = DATA / "tiny_dataset.toml"
 

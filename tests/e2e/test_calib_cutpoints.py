@@ -13,7 +13,7 @@ from orchardgen import dataset
 from orchardgen.calib import anchor, data as cdata, fit as cfit
 from orchardgen.depth import by_part, evaluate
 from orchardgen.depth.predictions import PredictionSet, Writer
-from tests.conftest import run_process
+from tests.helpers import run_process
 
 ALPHA, BETA = 1.4, 0.05
 
@@ -146,7 +146,7 @@ def test_anchor_reports_the_cut_point_error_per_strategy(cut_data, tmp_path):
 
 
 def test_shards_without_pruning_ground_truth_say_so(tmp_path):
-    from tests.test_columns import make_dataset
+    from tests.helpers.shards import make_dataset
 
     d = make_dataset(tmp_path / "v2", (("t0", "train", "box"), ("t1", "train", "box"), ("t2", "val", "box")),
                      version=2)

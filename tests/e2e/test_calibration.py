@@ -10,7 +10,7 @@ import pytest
 from orchardgen import dataset
 from orchardgen.calib import anchor, data as cdata, fit as cfit, sweep as sw
 from orchardgen.errors import InputError
-from tests.conftest import run_process
+from tests.helpers import run_process
 
 pytestmark = pytest.mark.blender
 ALPHA, BETA = 1.5, 0.1

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from orchardgen.errors import InputError
-from tests.conftest import ROOT, TINY, calibration_json, run_process
+from tests.helpers import ROOT, TINY, calibration_json, run_process
 
 
 def one_line_error(res, *needles):

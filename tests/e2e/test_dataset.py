@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from orchardgen import dataset
-from tests.conftest import DATA, ROOT, run_process
+from tests.helpers import DATA, ROOT, run_process
 
 pytestmark = pytest.mark.blender
 RECIPE = DATA / "tiny_dataset.toml"

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from orchardgen.render.devices import DeviceMissing, pick
-from tests.conftest import DATA, ROOT, TINY, render_jobs, run_process
+from tests.helpers import DATA, ROOT, TINY, run_process
+from tests.helpers.render import render_jobs
 
 
 def test_auto_order_and_missing_devices():

@@ -17,7 +17,7 @@ import pytest
 
 from orchardgen import ids
 from orchardgen.errors import InputError
-from tests.conftest import DATA, ROOT, calibration_json, run_process
+from tests.helpers import DATA, ROOT, calibration_json, run_process
 
 RECIPE = DATA / "tiny_dataset.toml"
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import DATA, ROOT, calibration_json, run_process
+from tests.helpers import DATA, ROOT, calibration_json, run_process
 
 pytestmark = pytest.mark.blender  # the reference dataset is rendered once per session
 

@@ -16,11 +16,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tests.conftest import ROOT  # noqa: E402
-from tests.test_refine_resume import inputs  # noqa: E402  (the refiner's input prediction set)
-from tests.test_selfsup import seq  # noqa: E402  (the rendered sequences)
-
-FIXTURES = (inputs, seq)  # the fixtures this module borrows, so that pytest finds them here
+from tests.helpers import ROOT  # noqa: E402
 
 pytestmark = [pytest.mark.blender, pytest.mark.slow]  # rendered datasets, several subprocesses a learner
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from orchardgen.scene import protocol
-from tests.conftest import DATA, ROOT, run_process
+from tests.helpers import DATA, ROOT, run_process
 
 RECIPE = f"""# three tiny trees, one camera set: three tasks of two frames
 schema = "orchardgen.dataset/1"
@@ -128,7 +128,7 @@ def test_a_bad_or_failed_job_is_answered_and_the_next_one_renders(tmp_path):
     from orchardgen.scene.objects import TreeObject
     from orchardgen.scene.run import RenderFailed, RenderProcess
     from orchardgen.trees import model
-    from tests.conftest import TINY
+    from tests.helpers import TINY
 
     rec = scene_recipes.load(DATA / "small_scene.toml")
     job = jobs.build(rec, model.load(TINY), TINY, rec.camera_sets["front"], out_dir=tmp_path / "f", seed=0,

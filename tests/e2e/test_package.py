@@ -1,7 +1,7 @@
 import subprocess
 import sys
 
-from tests.conftest import ROOT, run_process
+from tests.helpers import ROOT, run_process
 
 
 def test_import_and_help_do_not_load_bpy_or_torch():

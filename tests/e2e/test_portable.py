@@ -13,7 +13,7 @@ import pytest
 from orchardgen import dataset
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
-from tests.conftest import DATA, ROOT, TINY, run_process
+from tests.helpers import DATA, ROOT, TINY, run_process
 
 
 def _copy_recipe(dest: Path) -> Path:

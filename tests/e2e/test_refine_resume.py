@@ -18,11 +18,11 @@ from orchardgen.learn.logs import read_epochs  # noqa: E402
 
 torch = pytest.importorskip("torch")
 
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 
 pytestmark = pytest.mark.blender  # the session `ref` dataset is rendered
 
-PRED = "refine_resume_in"
+PRED = "refine_resume_in"  # the input prediction set of the `inputs` fixture (tests/e2e/conftest.py)
 EPOCHS = 4
 CONFIG = f"""schema = "orchardgen.refine/1"
 base = 8
@@ -36,23 +36,6 @@ patience = {EPOCHS}
 checkpoint_every = 1
 """
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # the same numerics in and out of process
-
-
-@pytest.fixture(scope="module")
-def inputs(ref):
-    """A noisy, biased metric input set for every frame of the tiny dataset."""
-    from orchardgen import dataset
-    from orchardgen.depth.predictions import Writer
-
-    ds = dataset.open(ref)
-    rng = np.random.default_rng(0)
-    with Writer(ref, PRED, "metric", {"test": True}) as w:
-        for e in ds.shards:
-            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
-                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
-        w.finish([], [])
-    yield PRED
-    shutil.rmtree(ref / "predictions" / PRED, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -308,7 +291,7 @@ def test_calib_provenance_is_checked(ref, setup, cli_module, tmp_path):
 
     cfg, _ = setup
     prov = provenance.record(ref, PredictionSet(ref, PRED), mask="tree", space="depth")
-    from tests.conftest import calibration_json
+    from tests.helpers import calibration_json
 
     calib = calibration_json(alpha=1.0, beta=0.0, pred=PRED, mask="tree")
     good, other = tmp_path / "good.json", tmp_path / "other.json"

@@ -4,17 +4,14 @@ resources are read back from the scheduler, bad requests submit nothing, a cance
 are resubmitted, and a task preempted with SIGTERM ends its frame, exits 75, is requeued and resumes."""
 
 import json
-import subprocess
-import time
 from pathlib import Path
 
 import pytest
 
-from tests import slurm_cluster as _slurm
-from tests.conftest import DATA, run_process
+from tests.helpers import DATA, run_process
+from tests.helpers.slurm import LONG, RECIPE, fields, live, sh, wait_until
 
 pytestmark = [pytest.mark.slurm, pytest.mark.blender]
-RECIPE, LONG = _slurm.RECIPE, _slurm.LONG  # 4 GT-only tasks of 2 frames; 1 task of 80 frames
 TIMEOUT = DATA / "slurm_timeout.toml"  # 1 task of 4,000 frames
 
 
@@ -28,39 +25,10 @@ def assert_same_shards(a, b):
     assert [k for k in sa if sa[k] != sb[k]] == []
 
 
-def sh(*argv, check=True):
-    res = subprocess.run([str(a) for a in argv], capture_output=True, text=True, timeout=120)
-    if check:
-        assert res.returncode == 0, f"{argv}: {res.stderr}"
-    return res
-
-
-def wait_until(what, check, timeout=240, poll=0.3):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = check()
-        if value:
-            return value
-        time.sleep(poll)
-    raise AssertionError(f"not within {timeout} s: {what}")
-
-
-def fields(job_id) -> dict:
-    from orchardgen.cluster.scheduler import job_fields
-
-    return job_fields(job_id)
-
-
 def status(out) -> dict:
     res = run_process("dataset", "status", out, "--json")
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
-
-
-def live(out) -> list:
-    from orchardgen.cluster.scheduler import ACTIVE, jobs_in
-
-    return [j for j in jobs_in(out) if j["state"] in ACTIVE]
 
 
 def frames_in_work(out) -> int:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import run_process
-from tests.test_slurm import live, sh, wait_until
+from tests.helpers import run_process
+from tests.helpers.slurm import live, sh, wait_until
 
 pytestmark = [pytest.mark.slurm, pytest.mark.blender]
 

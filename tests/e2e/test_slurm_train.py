@@ -7,8 +7,8 @@ import re
 
 import pytest
 
-from tests.conftest import run_process
-from tests.test_slurm import fields, sh, wait_until
+from tests.helpers import run_process
+from tests.helpers.slurm import fields, sh, wait_until
 
 torch = pytest.importorskip("torch")
 pytestmark = [pytest.mark.slurm, pytest.mark.blender]

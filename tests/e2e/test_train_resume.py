@@ -15,7 +15,7 @@ from orchardgen.learn.logs import read_epochs  # noqa: E402
 
 torch = pytest.importorskip("torch")
 
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 
 pytestmark = pytest.mark.blender  # the session `ref` dataset is rendered
 

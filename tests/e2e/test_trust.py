@@ -14,7 +14,7 @@ import pytest
 
 from orchardgen.dataset import shard as shards
 from orchardgen.dataset import validate as V
-from tests.conftest import ROOT, run_process
+from tests.helpers import ROOT, run_process
 
 
 @pytest.fixture
@@ -213,7 +213,7 @@ def test_selfsup_predict_refuses_fisheye_frames(tmp_path, monkeypatch):
     from orchardgen.errors import InputError
     from orchardgen.selfsup import predict as P
     from orchardgen.selfsup.config import SelfsupConfig
-    from tests.test_columns import make_dataset
+    from tests.helpers.shards import make_dataset
 
     d = make_dataset(tmp_path / "fish", fish=True, shards=(("t0", "train", "seq"), ("t1", "val", "seq")))
 
@@ -231,7 +231,7 @@ def test_selfsup_predict_refuses_fisheye_frames(tmp_path, monkeypatch):
 def test_selfsup_config_refuses_a_val_split_the_dataset_lacks(tmp_path):
     from orchardgen.errors import InputError
     from orchardgen.selfsup import config as C
-    from tests.test_columns import make_dataset
+    from tests.helpers.shards import make_dataset
 
     d = make_dataset(tmp_path / "d")
     from orchardgen import dataset

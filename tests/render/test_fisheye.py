@@ -9,7 +9,8 @@ import pytest
 
 from orchardgen import fisheye, frames
 from orchardgen.trees import model
-from tests.conftest import DATA, TINY, render_jobs
+from tests.helpers import DATA, TINY
+from tests.helpers.render import render_jobs
 
 RECIPE = DATA / "fisheye_scene.toml"
 
@@ -115,7 +116,7 @@ def test_ball_projects_to_its_label_centroid(tmp_path):
 
 @pytest.mark.blender
 def test_tree_pixels_lie_on_their_cylinders(tmp_path):
-    from tests.test_render_geometry import _surface_error
+    from tests.helpers.render import surface_error
 
     d = render_jobs(tmp_path / "tree", RECIPE)
     tree = model.load(TINY)
@@ -127,7 +128,7 @@ def test_tree_pixels_lie_on_their_cylinders(tmp_path):
         for code in (1, 2, 3):
             pts = fisheye.backproject(lens, f["cam2world"], f["depth"], f["labels"] == code)
             if len(pts):
-                errs.append(_surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
+                errs.append(surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
     e = np.concatenate(errs)
     assert len(e) > 500
     assert np.median(e) <= 0.5e-3 and np.percentile(e, 99) <= 3e-3, (np.median(e), np.percentile(e, 99))
@@ -136,7 +137,7 @@ def test_tree_pixels_lie_on_their_cylinders(tmp_path):
 @pytest.mark.blender
 def test_fisheye_frames_in_a_dataset(tmp_path):
     """Fisheye camera sets go through the dataset pipeline: shards carry the lens and range depth."""
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     recipe = tmp_path / "fish_dataset.toml"
     recipe.write_text(f'''schema = "orchardgen.dataset/1"
@@ -184,7 +185,7 @@ fractions = {{train = 0.5, val = 0.5}}
 def test_rectified_views_back_project_like_pinhole_frames(tmp_path):
     from orchardgen import camera
     from orchardgen.rectify import pinhole_K, rectify
-    from tests.test_render_geometry import _surface_error
+    from tests.helpers.render import surface_error
 
     d = render_jobs(tmp_path / "tree", RECIPE, sets=["equisolid_hd"])
     tree = model.load(TINY)
@@ -201,7 +202,7 @@ def test_rectified_views_back_project_like_pinhole_frames(tmp_path):
             inner = cv2.erode((labels == code).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
             pts = camera.backproject(K, f["cam2world"], depth, inner)
             if len(pts):
-                errs.append(_surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
+                errs.append(surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
     e = np.concatenate(errs)
     assert len(e) > 300
     assert np.median(e) <= 0.5e-3 and np.percentile(e, 90) <= 3e-3, (np.median(e), np.percentile(e, 90))

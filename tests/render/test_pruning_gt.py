@@ -14,7 +14,8 @@ import pytest
 from orchardgen import camera, frames, vocab
 from orchardgen.trees import model
 from orchardgen.trees import parts as pruning
-from tests.conftest import DATA, TINY, render_jobs
+from tests.helpers import DATA, TINY
+from tests.helpers.render import render_jobs
 
 pytestmark = pytest.mark.blender
 
@@ -238,7 +239,7 @@ def test_schema_2_shards_still_read(tmp_path):
     from orchardgen.dataset import export
     from orchardgen.dataset.validate import validate
     from orchardgen.errors import InputError
-    from tests.test_columns import make_dataset
+    from tests.helpers.shards import make_dataset
 
     d = make_dataset(tmp_path / "v2", version=2)
     assert [p for p in validate(d) if "sidecar" not in p] == []  # no columns asked of /2 shards

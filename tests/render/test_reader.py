@@ -11,7 +11,7 @@ import pytest
 
 from orchardgen import dataset
 from orchardgen.errors import InputError
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 pytestmark = pytest.mark.blender  # the shared tiny dataset
 

@@ -8,7 +8,7 @@ import shlex
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 pytestmark = pytest.mark.blender  # the shared tiny dataset
 

@@ -7,7 +7,6 @@ new K (and re-tested for visibility against the rectified depth), and every othe
 recomputed, so a shard made of the rectified frames validates.
 """
 
-import json
 
 import cv2
 import numpy as np
@@ -15,7 +14,8 @@ import pytest
 
 from orchardgen import camera, frames
 from orchardgen.trees import model
-from tests.conftest import DATA, TINY, render_jobs
+from tests.helpers import DATA, TINY
+from tests.helpers.render import pack_frames, render_jobs
 
 pytestmark = pytest.mark.blender
 
@@ -23,38 +23,17 @@ KIND_CODE = {"trunk": 1, "branch": 2, "spur": 3}
 TREE_FIELDS = ("id", "part", "kind", "parent", "cut_point_world", "base_diameter", "length")
 
 
-def _pack(src, root, name, split="val"):
-    """The complete frames in ``src`` as a dataset at ``root``: one shard, one tree."""
-    from orchardgen.dataset import manifest, shard
-
-    ids = frames.list_ids(src)
-    tree_id = json.loads((src / f"{ids[0]}.json").read_text())["tree_id"]
-    task = f"{tree_id}.bark_brown.{name}"
-    path = root / "shards" / split / tree_id / f"{task}.parquet"
-    shard.write(path, (shard.frame_row(src, fid, split) for fid in ids), len(ids),
-                {"schema": shard.SHARD_SCHEMA, "task": {"task_id": task}})
-    shard.write_sidecar(root, {"task_id": task, "index": 0, "split": split, "tree_id": tree_id,
-                               "config_hash": "0" * 64, "seed": 0}, len(ids), {})
-    entry = {"path": str(path.relative_to(root)), "task_id": task, "tree_id": tree_id, "split": split,
-             "material": "bark_brown", "camera_set": name, "rows": len(ids), "bytes": path.stat().st_size,
-             "sha256": shard.sha256_file(path)}
-    (root / "dataset.json").write_text(json.dumps({
-        "schema": manifest.MANIFEST_SCHEMA, "name": name, "splits": {split: [tree_id]}, "shards": [entry],
-        "totals": {"frames": len(ids), "shards": 1, "trees": 1, "bytes": entry["bytes"]}}))
-    return root
-
-
 @pytest.fixture(scope="session")
 def fish_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("rectify_parts")
     src = render_jobs(root / "frames", DATA / "rectify_scene.toml")
-    return _pack(src, root / "data", "fish")
+    return pack_frames(src, root / "data", "fish")
 
 
 @pytest.fixture(scope="session")
 def rectified(fish_dataset, tmp_path_factory):
     """The fisheye dataset rectified at 90° (the source's size) and at 50° (320×240: some cut points outside)."""
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     from orchardgen import dataset
 
@@ -176,7 +155,7 @@ def test_rectified_frames_make_a_valid_shard_with_every_column(rectified, tmp_pa
     for fid, r in out[90].items():
         instances = {k: r[k] for k in ("part_ids", "cylinder_ids", "radius")}
         frames.write(d, fid, r["rgb"], r["depth"], r["labels"], r["meta"], instances)
-    data = _pack(d, tmp_path / "data", "fish")
+    data = pack_frames(d, tmp_path / "data", "fish")
     assert validate(data) == []
     carried = ("tree_id", "split", "material", "camera_set", "shot", "view", "group_id", "cam2world",
                "tree_to_world", "box_present", "box_to_world", "seed")

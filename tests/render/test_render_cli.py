@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from orchardgen import frames
-from tests.conftest import DATA, TINY, run_process
+from tests.helpers import DATA, TINY, run_process
 
 RECIPE = DATA / "small_scene.toml"
 

@@ -7,7 +7,8 @@ import pytest
 
 from orchardgen import camera, frames, vocab
 from orchardgen.trees import model
-from tests.conftest import DATA, TINY, render_jobs
+from tests.helpers import DATA, TINY
+from tests.helpers.render import render_jobs, surface_error
 
 pytestmark = pytest.mark.blender
 
@@ -92,22 +93,6 @@ def test_k_is_derived_from_the_camera(sphere_frames):
             assert f["K"][0, 2] == (W - 1) / 2 and f["K"][1, 2] == (H - 1) / 2
 
 
-def _surface_error(points, tree, rows, to_world):
-    a = camera_points(tree.start[rows], to_world)
-    b = camera_points(tree.end[rows], to_world)
-    r0, r1 = tree.radius_start[rows], tree.radius_end[rows]
-    ab = b - a
-    t = np.clip(np.einsum("nmk,mk->nm", points[:, None, :] - a[None], ab) / (ab * ab).sum(1), 0, 1)
-    foot = a[None] + t[..., None] * ab[None]
-    d = np.linalg.norm(points[:, None, :] - foot, axis=2)
-    return np.abs(d - (r0 + t * (r1 - r0))).min(axis=1)
-
-
-def camera_points(p, m):
-    m = np.asarray(m)
-    return p @ m[:3, :3].T + m[:3, 3]
-
-
 def test_tree_pixels_lie_on_their_cylinders(tree_frames):
     tree = model.load(TINY)
     errors = {k: [] for k in ("trunk", "branch", "spur")}
@@ -116,7 +101,7 @@ def test_tree_pixels_lie_on_their_cylinders(tree_frames):
         for kind, code in (("trunk", 1), ("branch", 2), ("spur", 3)):
             pts = camera.backproject(f["K"], f["cam2world"], f["depth"], f["labels"] == code)
             if len(pts):
-                errors[kind].append(_surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
+                errors[kind].append(surface_error(pts, tree, np.flatnonzero(tree.kind == code), t2w))
     allerr = np.concatenate([np.concatenate(v) for v in errors.values()])
     assert all(len(v) for v in errors.values())  # every kind was seen
     assert len(allerr) > 2000

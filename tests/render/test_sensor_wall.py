@@ -18,7 +18,8 @@ import pytest
 
 from orchardgen import frames, vocab
 from orchardgen.sensors import presets, stereo
-from tests.conftest import DATA, render_jobs
+from tests.helpers import DATA
+from tests.helpers.render import render_jobs
 
 pytestmark = pytest.mark.blender
 
@@ -113,13 +114,13 @@ def test_dataset_sensors_writes_previews_of_the_rendered_rig(wall_pairs, tmp_pat
     in the hole colour); ``dataset preview`` writes what it wrote before."""
     from orchardgen import preview
     from orchardgen.depth.predictions import PredictionSet
-    from tests.test_rectify_parts import _pack
+    from tests.helpers.render import pack_frames
 
     src = tmp_path / "files"
     for pair in wall_pairs:
         for f in pair:
             frames.write(src, f["meta"]["frame_id"], f["rgb"], f["depth"], f["labels"], f["meta"])
-    data = _pack(src, tmp_path / "data", "wall")
+    data = pack_frames(src, tmp_path / "data", "wall")
     res = cli("dataset", "sensors", data, "--sensor", "zed2i")
     assert res.exit_code == 0, res.output
     ps = PredictionSet(data, "zed2i")

@@ -9,7 +9,7 @@ import pytest
 
 from orchardgen import dataset
 from orchardgen.dataset.select import split_seed
-from tests.conftest import run_process
+from tests.helpers import run_process
 
 pytestmark = pytest.mark.blender
 ALPHA, BETA = 1.5, 0.1

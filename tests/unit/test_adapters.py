@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from orchardgen.errors import InputError
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 HIDDEN, LAYERS = 32, 4  # the tiny model (da2.tiny_config)
 

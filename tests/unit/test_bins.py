@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from orchardgen.errors import InputError  # noqa: E402
 from orchardgen.train import bins, losses  # noqa: E402
-from tests.conftest import DATA, ROOT, run_process  # noqa: E402
+from tests.helpers import DATA, ROOT, run_process  # noqa: E402
 
 
 ONE_THREAD = {"OMP_NUM_THREADS": "1"}  # these small models run several times faster on one thread of a busy CPU

@@ -16,8 +16,9 @@ from orchardgen.calib import anchor, data as cdata, sweep as sw
 from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import PredictionSet, Writer
 from orchardgen.errors import InputError
-from tests.conftest import DATA, render_jobs, run_process
-from tests.test_columns import make_dataset
+from tests.helpers import DATA, run_process
+from tests.helpers.render import render_jobs
+from tests.helpers.shards import make_dataset
 
 ALPHA, BETA = 1.5, 0.1
 FLOOR = 1e-3

@@ -12,7 +12,7 @@ from orchardgen.calib import data as cdata, fit as cfit, sweep as sw
 from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import Writer
 from orchardgen import frames, vocab
-from tests.test_columns import make_dataset
+from tests.helpers.shards import make_dataset
 
 
 def _flat(d, pre=""):

@@ -10,7 +10,7 @@ import pytest
 from orchardgen import dataset, frames
 from orchardgen.dataset import columns, manifest, recipe, shard
 from orchardgen.dataset.validate import validate
-from tests.test_columns import H, W, _frame, write_sidecar
+from tests.helpers.shards import H, W, synthetic_frame, write_sidecar
 
 CODECS = frames.RGB_CODECS
 
@@ -26,7 +26,7 @@ def _write_mixed(root, codecs=CODECS, n=4, seed=0):
         work = root / ".work" / task
         ids = []
         for i in range(n):
-            fid, rgb, depth, labels, meta = _frame(i, tree, task, "lr"[i % 2], rng)
+            fid, rgb, depth, labels, meta = synthetic_frame(i, tree, task, "lr"[i % 2], rng)
             rgb[: H // 2, : W // 2] = 17  # some flat area, as renders have
             frames.write(work, fid, rgb, depth, labels, meta)
             ids.append(fid)
@@ -91,7 +91,7 @@ def test_mixed_dataset_reads_validates_and_records_the_codec(tmp_path):
 
 
 def test_older_png_shards_and_new_codec_shards_read_together(tmp_path):
-    from tests.test_columns import make_dataset
+    from tests.helpers.shards import make_dataset
 
     old = make_dataset(tmp_path / "old", version=3)  # an orchardgen.shard/3 dataset: PNG, no codec columns
     assert "rgb_zstd" not in pq.ParquetFile(next(old.rglob("*.parquet"))).schema_arrow.names

@@ -11,7 +11,7 @@ import pytest
 from orchardgen import config
 from orchardgen.config import REQUIRED, Table, fill, opt
 from orchardgen.errors import InputError
-from tests.conftest import DATA, ROOT, run_process
+from tests.helpers import DATA, ROOT, run_process
 
 # The commented files: every key they set, or document as `# key = value`, must be a dataclass field with
 # that default, unless the line's comment says `default` (a deliberate example value).

@@ -8,7 +8,7 @@ import runpy
 import click
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "bench" / "README.md"]
 TOP = ("orchardgen/", "configs/", "blender_scenes/", "datasets/", "studies/", "trees/", "tests/", "bench/",

@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 from orchardgen import fisheye  # noqa: E402
 from orchardgen.errors import InputError  # noqa: E402
 from orchardgen.train import daa, fisheye_embed  # noqa: E402
-from tests.conftest import ROOT, run_process  # noqa: E402
+from tests.helpers import ROOT, run_process  # noqa: E402
 
 CONFIG = ROOT / "configs" / "fisheye_daa.toml"
 

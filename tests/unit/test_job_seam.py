@@ -17,7 +17,7 @@ from orchardgen.scene.objects import (OBJECT_TYPES, BoxObject, CylindersObject, 
                                       SphereObject, TreeObject)
 from orchardgen.trees import mesh as meshing
 from orchardgen.trees import model
-from tests.conftest import DATA, ROOT, TINY
+from tests.helpers import DATA, ROOT, TINY
 
 DEFAULT = ROOT / "blender_scenes" / "default.toml"
 FISHEYE = ROOT / "blender_scenes" / "fisheye.toml"

@@ -10,7 +10,7 @@ from orchardgen.depth import join
 from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.predictions import PredictionSet, Writer
 from orchardgen.errors import InputError
-from tests.test_columns import make_dataset
+from tests.helpers.shards import make_dataset
 
 SHARDS = (("t0", "train", "stereo"), ("t1", "train", "stereo"), ("t2", "val", "stereo"))
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 PKG = ROOT / "orchardgen"
 UPPER = ("render", "learn", "train", "refine", "selfsup", "commands", "study")

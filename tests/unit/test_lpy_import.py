@@ -7,7 +7,7 @@ import pytest
 
 from orchardgen.errors import InputError
 from orchardgen.trees.lpy import import_lpy
-from tests.conftest import LAB_TREES
+from tests.helpers import LAB_TREES
 
 RADIAL = np.array([1.0, 0.0, 0.0])
 

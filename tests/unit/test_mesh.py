@@ -3,7 +3,7 @@ import pytest
 
 from orchardgen.trees import mesh as meshing
 from orchardgen.trees import model
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 def _signed_volumes(m: meshing.Mesh, n_cyl: int) -> np.ndarray:

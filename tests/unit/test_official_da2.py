@@ -438,7 +438,7 @@ def test_infer_size_is_the_official_rounding():
 
 @pytest.mark.blender
 def test_predict_and_train_options_on_a_dataset(ref, tmp_path):
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     rel = _save(official_state(SMALL, seed=8), tmp_path / "depth_anything_v2_vits.pth")
     res = run_process("predict", "--data", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56")

@@ -16,7 +16,8 @@ from orchardgen.scene import job as jobs
 from orchardgen.scene import recipe as recipes
 from orchardgen.scene.shots import expand
 from orchardgen.trees import model
-from tests.conftest import ROOT, TINY, render_jobs, run_process
+from tests.helpers import ROOT, TINY, run_process
+from tests.helpers.render import render_jobs
 
 SCENES = ROOT / "blender_scenes"
 PAPER = SCENES / "paper.toml"

@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 CSV = ROOT / "studies" / "paper_values.csv"
 PAPER = ROOT.parent / "shared" / "papers" / "004_073d656d576c9ba7.txt"

@@ -5,7 +5,7 @@ import pytest
 
 from orchardgen.trees import model
 from orchardgen.trees.procedural import generate
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 def _sha(path):

@@ -122,7 +122,7 @@ def _input_set(ref, name="refine_in2"):
 def test_refine_learns_then_predict_and_eval(ref, tmp_path):
     import json
 
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     name = _input_set(ref)
     run = tmp_path / "run"
@@ -145,7 +145,7 @@ def test_refine_learns_then_predict_and_eval(ref, tmp_path):
 
 @pytest.mark.blender
 def test_sweep_writes_the_ablation_table(ref, tmp_path):
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     name = _input_set(ref, "refine_in3")
     res = run_process("refine", "sweep", "--data", ref, "--pred", name, "--out", tmp_path / "sw", "--fusion", "on,off",

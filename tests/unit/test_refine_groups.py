@@ -9,7 +9,7 @@ from orchardgen.errors import InputError
 from orchardgen.refine.data import _orders, check_input_kind, shard_plan, shot_levels
 from orchardgen.scene import recipe as recipes
 from orchardgen.scene.shots import expand
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 PAPER = ROOT / "blender_scenes" / "paper.toml"
 FAMILIES = ("cam", "box_cam", "box_ref")

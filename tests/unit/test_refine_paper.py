@@ -15,7 +15,7 @@ from orchardgen.errors import InputError  # noqa: E402
 from orchardgen.refine.config import RefineConfig  # noqa: E402
 from orchardgen.refine.models import (PaperDinoRefiner, PaperStereoUNet, StereoUNet, paper_widths,  # noqa: E402
                                       parameter_counts, side_widths, tap_layers, tiny_dino)
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 
 
 def _inputs(B, V, H, W, seed=0):
@@ -312,7 +312,7 @@ def test_paper_dino_run_says_not_pretrained_and_counts_frozen(ref, inputs, tmp_p
 
 @pytest.mark.blender
 def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
-    from tests.conftest import calibration_json, run_process
+    from tests.helpers import calibration_json, run_process
 
     calib = tmp_path / "c.json"
     calib.write_text(json.dumps(calibration_json(alpha=0.8, beta=0.0, pred=inputs)))

@@ -9,7 +9,7 @@ from orchardgen import camera
 from orchardgen.errors import InputError
 from orchardgen.scene import recipe as recipes
 from orchardgen.scene.shots import expand
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 SCENES = ROOT / "blender_scenes"
 

@@ -9,7 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from orchardgen.errors import InputError  # noqa: E402
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

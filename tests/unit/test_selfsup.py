@@ -13,7 +13,7 @@ from orchardgen.camera import look_at  # noqa: E402
 from orchardgen.selfsup import data, losses, poses, warp  # noqa: E402
 from orchardgen.selfsup.config import SelfsupConfig  # noqa: E402
 from orchardgen.selfsup.models import CMOGA, DepthNet, PoseNet, disp_to_depth  # noqa: E402
-from tests.conftest import ROOT, run_process  # noqa: E402
+from tests.helpers import ROOT, run_process  # noqa: E402
 
 W, H = 64, 48
 K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
@@ -169,54 +169,6 @@ def test_pose_errors():
 
 
 # ---------------------------------------------------------------------- rendered sequences
-
-
-# A camera stepping 6 cm along the row, looking straight ahead at the tree: the parallax self-supervision needs
-# (an arc around the trunk barely moves the tree in the image). 16 samples: with one Cycles seed the noise is
-# the same in every frame, so few samples would reward identity warps.
-POSITIONS = [[-0.2 + 0.06 * k, -1.2, 0.75] for k in range(6)]
-SCENE = f"""schema = "orchardgen.scene/1"
-name = "selfsup_test"
-
-[render]
-resolution = [128, 96]
-samples = 16
-
-[trellis]
-enabled = false
-
-[camera_sets.walk]
-[[camera_sets.walk.shots]]
-type = "fixed"
-positions = {POSITIONS}
-targets = {[[x, 0.0, 0.6] for x, _, _ in POSITIONS]}
-"""
-
-DATASET = """schema = "orchardgen.dataset/1"
-name = "selfsup_test"
-scene = "scene.toml"
-camera_sets = ["walk"]
-materials = ["bark_brown"]
-samples = 16
-seed = 1
-
-[trees]
-generate = [{arch = "tiny", count = 3, seed = 5}]
-
-[split]
-fractions = {train = 0.67, val = 0.33}
-"""
-
-
-@pytest.fixture(scope="module")
-def seq(tmp_path_factory):
-    """Rendered sequences of the tiny tree: 6 frames per tree, 2 trees for training, 1 for validation."""
-    d = tmp_path_factory.mktemp("selfsup")
-    (d / "scene.toml").write_text(SCENE)
-    (d / "data.toml").write_text(DATASET)
-    res = run_process("dataset", "build", d / "data.toml", "--out", d / "data")
-    assert res.returncode == 0, res.stderr
-    return d / "data"
 
 
 @pytest.fixture(autouse=True)

@@ -19,7 +19,8 @@ import pytest
 from orchardgen import camera, frames
 from orchardgen.errors import InputError
 from orchardgen.sensors import presets, stereo, tof
-from tests.conftest import TINY, render_jobs, run_process
+from tests.helpers import TINY, run_process
+from tests.helpers.render import render_jobs
 
 W, H = 640, 360
 K = np.array([[620.0, 0.0, 330.5], [0.0, 620.0, 175.25], [0.0, 0.0, 1.0]])

@@ -15,7 +15,7 @@ from orchardgen.scene import recipe as recipes
 from orchardgen.scene.objects import RenderJob, RenderSettings
 from orchardgen.scene.shots import expand
 from orchardgen.selfsup import data as selfsup_data
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 SCENES = ROOT / "blender_scenes"
 
@@ -213,7 +213,7 @@ def test_frame_seeds_are_stable_distinct_and_in_range():
 def test_job_json_round_trip_with_the_flag_and_older_jobs_load(tmp_path):
     from orchardgen.scene import job as jobs
     from orchardgen.trees import model
-    from tests.conftest import TINY
+    from tests.helpers import TINY
 
     p = _recipe(tmp_path, "heights = [1.0]\nstep = 0.1\ncount = 2\n", render="[render]\nseed_per_frame = true\n")
     r = recipes.load(p)
@@ -266,7 +266,7 @@ def _walk_job(recipe_path, out) -> RenderJob:
     """The job that rendered set ``walk`` of a recipe into ``out`` (as tests.conftest.render_jobs builds it)."""
     from orchardgen.scene import job as jobs
     from orchardgen.trees import model
-    from tests.conftest import TINY
+    from tests.helpers import TINY
 
     r = recipes.load(recipe_path)
     j = jobs.build(r, model.load(TINY), TINY, r.camera_sets["walk"], out_dir=out, seed=0, samples=2)
@@ -276,7 +276,7 @@ def _walk_job(recipe_path, out) -> RenderJob:
 def test_seed_per_frame_renders_new_noise_per_frame_and_the_same_ground_truth(tmp_path):
     from orchardgen import frames
     from orchardgen.render import worker
-    from tests.conftest import render_jobs
+    from tests.helpers.render import render_jobs
 
     (tmp_path / "off").mkdir()
     (tmp_path / "on").mkdir()

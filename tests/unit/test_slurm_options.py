@@ -39,7 +39,7 @@ def test_bad_resources_name_their_option(kw, option):
 
 def test_array_specs_and_scripts_name_only_open_indices(tmp_path):
     from orchardgen.dataset import submit
-    from tests.conftest import DATA
+    from tests.helpers import DATA
 
     assert submit.array_spec([0, 1, 2, 3, 7, 9, 10]) == "0-3,7,9-10" and submit.array_spec([5]) == "5"
     text = submit.sbatch_script(DATA / "tiny_dataset.toml", tmp_path / "d", num_tasks=12, indices=[1, 2, 5],

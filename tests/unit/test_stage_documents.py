@@ -9,7 +9,7 @@ import pytest
 from orchardgen.documents.calibration import Calibration
 from orchardgen.documents.sweep import SweepBest
 from orchardgen.errors import InputError
-from tests.conftest import calibration_json, run_process
+from tests.helpers import calibration_json, run_process
 
 
 def _written(tmp_path, **edits):

@@ -4,7 +4,7 @@ writes anything (orchardgen.study.checks): one line naming the recipe key or the
 import pytest
 
 from orchardgen.errors import InputError
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 STUDIES = ROOT / "studies"
 

@@ -194,7 +194,7 @@ def test_edge_mask_coverage_on_rendered_frames(ref, tmp_path):
     import json
 
     from orchardgen import dataset
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     ds = dataset.open(ref)
     signed, absolute = [], []

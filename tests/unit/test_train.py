@@ -13,7 +13,7 @@ from orchardgen.learn.logs import read_epochs  # noqa: E402
 torch = pytest.importorskip("torch")
 
 from orchardgen.train import losses  # noqa: E402
-from tests.conftest import DATA, ROOT, run_process  # noqa: E402
+from tests.helpers import DATA, ROOT, run_process  # noqa: E402
 
 CONFIG = DATA / "train_tiny.toml"
 

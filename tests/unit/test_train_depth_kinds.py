@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from orchardgen.errors import InputError
-from tests.test_columns import make_dataset
+from tests.helpers.shards import make_dataset
 
 
 def test_training_refuses_a_split_that_mixes_planar_and_range_depth(tmp_path):

@@ -6,7 +6,7 @@ import pytest
 
 from orchardgen.errors import InputError
 from orchardgen.trees import model
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 def _doc(**over):
@@ -152,7 +152,7 @@ def test_malformed_rejected_by_cli_with_exit_2_and_nothing_written(cli, tmp_path
 
 
 def test_malformed_in_a_fresh_process_has_no_traceback(tmp_path):
-    from tests.conftest import run_process
+    from tests.helpers import run_process
 
     path = _write_case(tmp_path, "neg", _set(["cylinders", 3, "radius_start"], -0.01))
     res = run_process("trees", "validate", path)
