@@ -10,52 +10,14 @@ import pytest
 from orchardgen import dataset
 from orchardgen.calib import data as cdata, fit as cfit, sweep as sw
 from orchardgen.depth import pairs as dpairs
-from orchardgen.depth.predictions import Writer
-from orchardgen import frames, vocab
-from tests.helpers.shards import make_dataset
-
-
-def _flat(d, pre=""):
-    if isinstance(d, dict):
-        for k, v in d.items():
-            yield from _flat(v, f"{pre}.{k}")
-    elif isinstance(d, list):
-        for i, v in enumerate(d):
-            yield from _flat(v, f"{pre}[{i}]")
-    else:
-        yield pre, d
-
-
-def _same(a: dict, b: dict, rel=1e-9):
-    fa, fb = dict(_flat(a)), dict(_flat(b))
-    assert fa.keys() == fb.keys()
-    for k, x in fa.items():
-        y = fb[k]
-        if isinstance(x, float) and isinstance(y, float):
-            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=rel, abs=1e-12), k
-        else:
-            assert x == y, k
+from orchardgen import frames
+from tests.helpers.calib import _same, calib_dataset
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = make_dataset(tmp_path_factory.mktemp("calib_speed") / "data",
-                        shards=(("t0", "train", "box"), ("t2", "train", "box"), ("t1", "val", "box")), n=6)
-    ds = dataset.open(root)
-    rng = np.random.default_rng(3)
-    for name, how in (("good", "good"), ("wild", "wild")):
-        w = Writer(root, name, "metric", {"test": True})
-        for e in ds.shards:
-            def gen(e=e, how=how):
-                for i, f in enumerate(ds.rows(e, columns=["frame_id", "depth"])):
-                    g = f["depth"].astype(np.float64)
-                    p = (g - 0.1) / 1.5 + rng.normal(0, 0.01 if how == "good" else 0.4, g.shape)
-                    if i % 3 == 1:
-                        p[::4, :] = np.nan  # non-finite predictions: left out of the fit, at the floor
-                    yield f["frame_id"], p.astype(np.float32)
-            w.write_task(e["task_id"], gen())
-        w.finish([], [])
-    return root
+    """A synthetic dataset of three shards with a good and a wild prediction set (tests/helpers/calib.py)."""
+    return calib_dataset(tmp_path_factory.mktemp("calib_speed") / "data")
 
 
 @pytest.mark.parametrize("pred", ["good", "wild"])
@@ -85,14 +47,6 @@ def test_wild_predictions_are_read_again(data, monkeypatch):
     monkeypatch.setattr(cfit, "_pass2", lambda a: reads.append(a[-1]) or orig(a))
     cfit.fit(data, "wild", cfit.FitSpec(mask="tree"))
     assert sum(len(r) for r in reads) > 0
-
-
-def test_label_mask_is_frames_mask():
-    rng = np.random.default_rng(0)
-    labels = rng.integers(0, 256, (37, 53)).astype(np.uint8)
-    for name in vocab.MASKS:
-        np.testing.assert_array_equal(dpairs.label_mask(labels, name), frames.mask(labels, name))
-        np.testing.assert_array_equal(dpairs.label_mask(labels.astype(np.int32), name), frames.mask(labels, name))
 
 
 def test_sweep_erosions_from_the_pixel_list(data):
@@ -194,35 +148,6 @@ def test_sweep_frame_statistics_equal_each_configuration_computed_alone(data, ho
             ok = np.isfinite(x).all(axis=0) & np.isfinite(y)
             assert left[ei, si] == np.count_nonzero(region) - np.count_nonzero(ok)
             np.testing.assert_allclose(stats[ei, :, si], sw._stats(x[:, ok], y[ok]), rtol=1e-10, atol=1e-9)
-
-
-def test_jobs_workers_serve_both_passes_and_stop_with_their_owner(data, cli, tmp_path, monkeypatch):
-    """``--jobs 2``: one set of worker processes serves both passes of a fit (the shards' results in shard
-    order, the same numbers as one process), and it is stopped when the fit that owns it returns."""
-    from orchardgen import parallel
-
-    made, stopped = [], []
-
-    class Counted(parallel.ProcessPoolExecutor):
-        def __init__(self, *a, **k):
-            made.append(self)
-            super().__init__(*a, **k)
-
-        def shutdown(self, *a, **k):
-            stopped.append(self)
-            super().shutdown(*a, **k)
-
-    monkeypatch.setattr(parallel, "ProcessPoolExecutor", Counted)
-    one = cfit.fit(data, "good", cfit.FitSpec(mask="tree"))
-    assert made == []  # one job: nothing started
-    two = cfit.fit(data, "good", cfit.FitSpec(mask="tree"), jobs=2, rescore_pixels=True)  # two passes, one pool
-    assert len(made) == 1 and stopped == made
-    _same(one, cfit.fit(data, "good", cfit.FitSpec(mask="tree"), rescore_pixels=True))
-    _same(two, one)
-    res = cli("calibrate", "fit", data, "--pred", "good", "--mask", "tree", "--jobs", "2", "--out",
-              tmp_path / "calib.json")
-    assert res.exit_code == 0, res.output
-    assert len(made) == 2 and stopped == made  # the command's fit owned (and stopped) its own
 
 
 def test_workers_map_in_item_order_and_start_afresh_after_an_error():

@@ -24,6 +24,7 @@ pytest.importorskip("transformers")
 import torch.nn.functional as F  # noqa: E402
 
 from orchardgen.errors import InputError  # noqa: E402
+from tests.helpers.da2 import _save, official_state  # noqa: E402
 
 VITS = {"hidden": 384, "layers": 12, "heads": 6, "features": 64, "out": [48, 96, 192, 384]}
 SMALL = {"hidden": 128, "layers": 12, "heads": 2, "features": 32, "out": [16, 32, 64, 128]}
@@ -31,56 +32,6 @@ LAYER_IDX = {12: [2, 5, 8, 11], 24: [4, 11, 17, 23]}  # the official intermediat
 
 
 # --- an official-layout state dict ------------------------------------------------------------------------
-
-def official_state(arch: dict, seed: int = 0) -> dict:
-    """Random tensors under the official module names (DINOv2 ``pretrained.*`` with img_size 518, patch 14,
-    layer scale; DPTHead ``depth_head.*`` without BN or class-token readout)."""
-    g = torch.Generator().manual_seed(seed)
-
-    def rnd(*shape, std=None):
-        fan_in = math.prod(shape[1:]) if len(shape) > 1 else shape[0]
-        return torch.randn(*shape, generator=g) * (std if std is not None else 1.0 / math.sqrt(fan_in))
-
-    C, L, feat, out = arch["hidden"], arch["layers"], arch["features"], arch["out"]
-    sd = {"pretrained.cls_token": rnd(1, 1, C, std=0.5), "pretrained.mask_token": rnd(1, C, std=0.02),
-          "pretrained.pos_embed": rnd(1, 37 * 37 + 1, C, std=0.5),
-          "pretrained.patch_embed.proj.weight": rnd(C, 3, 14, 14), "pretrained.patch_embed.proj.bias": rnd(C, std=0.1),
-          "pretrained.norm.weight": 1 + rnd(C, std=0.1), "pretrained.norm.bias": rnd(C, std=0.1)}
-    for i in range(L):
-        b = f"pretrained.blocks.{i}."
-        sd.update({b + "norm1.weight": 1 + rnd(C, std=0.1), b + "norm1.bias": rnd(C, std=0.1),
-                   b + "attn.qkv.weight": rnd(3 * C, C), b + "attn.qkv.bias": rnd(3 * C, std=0.1),
-                   b + "attn.proj.weight": rnd(C, C), b + "attn.proj.bias": rnd(C, std=0.1),
-                   b + "ls1.gamma": 0.5 + rnd(C, std=0.1), b + "norm2.weight": 1 + rnd(C, std=0.1),
-                   b + "norm2.bias": rnd(C, std=0.1), b + "mlp.fc1.weight": rnd(4 * C, C),
-                   b + "mlp.fc1.bias": rnd(4 * C, std=0.1), b + "mlp.fc2.weight": rnd(C, 4 * C),
-                   b + "mlp.fc2.bias": rnd(C, std=0.1), b + "ls2.gamma": 0.5 + rnd(C, std=0.1)})
-    h = "depth_head."
-    for i, o in enumerate(out):
-        sd[h + f"projects.{i}.weight"] = rnd(o, C, 1, 1)
-        sd[h + f"projects.{i}.bias"] = rnd(o, std=0.1)
-        sd[h + f"scratch.layer{i + 1}_rn.weight"] = rnd(feat, o, 3, 3)
-    sd[h + "resize_layers.0.weight"] = rnd(out[0], out[0], 4, 4)  # ConvTranspose2d: (in, out, k, k)
-    sd[h + "resize_layers.0.bias"] = rnd(out[0], std=0.1)
-    sd[h + "resize_layers.1.weight"] = rnd(out[1], out[1], 2, 2)
-    sd[h + "resize_layers.1.bias"] = rnd(out[1], std=0.1)
-    sd[h + "resize_layers.3.weight"] = rnd(out[3], out[3], 3, 3)
-    sd[h + "resize_layers.3.bias"] = rnd(out[3], std=0.1)
-    for r in range(1, 5):
-        R = h + f"scratch.refinenet{r}."
-        sd[R + "out_conv.weight"] = rnd(feat, feat, 1, 1)
-        sd[R + "out_conv.bias"] = rnd(feat, std=0.1)
-        for u in (1, 2):
-            for c in (1, 2):
-                sd[R + f"resConfUnit{u}.conv{c}.weight"] = rnd(feat, feat, 3, 3)
-                sd[R + f"resConfUnit{u}.conv{c}.bias"] = rnd(feat, std=0.1)
-    sd[h + "scratch.output_conv1.weight"] = rnd(feat // 2, feat, 3, 3)
-    sd[h + "scratch.output_conv1.bias"] = rnd(feat // 2, std=0.1)
-    sd[h + "scratch.output_conv2.0.weight"] = rnd(32, feat // 2, 3, 3)
-    sd[h + "scratch.output_conv2.0.bias"] = rnd(32, std=0.1)
-    sd[h + "scratch.output_conv2.2.weight"] = rnd(1, 32, 1, 1)
-    sd[h + "scratch.output_conv2.2.bias"] = torch.tensor([0.5])  # keeps the relative ReLU output off zero
-    return sd
 
 
 # --- the official forward pass, from the official source ----------------------------------------------------
@@ -196,10 +147,6 @@ def ref_image2tensor(raw_rgb: np.ndarray, input_size=518) -> torch.Tensor:
 
 
 # --- helpers --------------------------------------------------------------------------------------------------
-
-def _save(sd, path):
-    torch.save(sd, path)
-    return path
 
 
 def _close(a, b, tol=1e-4):
@@ -436,20 +383,3 @@ def test_infer_size_is_the_official_rounding():
     assert infer_size(300, 310, 518) == (518, 532)  # 535.3 → 532, still above 518
 
 
-@pytest.mark.blender
-def test_predict_and_train_options_on_a_dataset(ref, tmp_path):
-    from tests.helpers import run_process
-
-    rel = _save(official_state(SMALL, seed=8), tmp_path / "depth_anything_v2_vits.pth")
-    res = run_process("predict", "--data", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56")
-    assert res.returncode == 2 and "--checkpoint-kind" in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    res = run_process("predict", "--data", ref, "--weights", rel, "--name", "o_rel", "--split", "val", "--input-size", "56",
-                      "--checkpoint-kind", "relative")
-    assert res.returncode == 0, res.stderr
-    doc = json.loads((ref / "predictions" / "o_rel" / "predictions.json").read_text())
-    assert doc["kind"] == "disparity" and doc["source"]["model"]["pos_embed_interpolation"] == "official"
-    __import__("shutil").rmtree(ref / "predictions" / "o_rel")
-    res = run_process("tile", ref, "--predictor", "test-luma", "--name", "o_x", "--checkpoint-kind", "metric")
-    assert res.returncode == 2 and "only for an official Depth Anything V2 .pth" in res.stderr
-    res = run_process("train", "--data", ref, "--out", tmp_path / "run", "--init", "tiny", "--checkpoint-kind", "metric")
-    assert res.returncode == 2 and "--checkpoint-kind: only with --weights" in res.stderr

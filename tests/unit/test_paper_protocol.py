@@ -1,23 +1,20 @@
 """The paper's scene and protocol (issue 16): the lean, offsets, box, camera-set families, trunk-only renders,
 camera-set selectors with position ranges, seeded tree splits, one view per rig, the paper's recipes."""
 
-import json
 import math
-import tomllib
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from orchardgen import camera, dataset, frames
+from orchardgen import camera
 from orchardgen.dataset import select
 from orchardgen.errors import InputError
 from orchardgen.scene import job as jobs
 from orchardgen.scene import recipe as recipes
 from orchardgen.scene.shots import expand
 from orchardgen.trees import model
-from tests.helpers import ROOT, TINY, run_process
-from tests.helpers.render import render_jobs
+from tests.helpers import ROOT, TINY
 
 SCENES = ROOT / "blender_scenes"
 PAPER = SCENES / "paper.toml"
@@ -273,260 +270,7 @@ def test_train_config_split_keys():
 # ---------------------------------------------------------------------- the paper's recipes
 
 
-def test_paper_recipes_plan_with_a_tree_folder(tmp_path):
-    res = run_process("dataset", "plan", ROOT / "datasets" / "paper_spur.toml", "--trees", ROOT / "trees",
-                      "--out", tmp_path / "spur", "--no-estimate")
-    assert res.returncode == 0, res.stderr
-    assert "84 tasks, 9576 frames, 7 trees" in res.stdout and "1368 frames per tree" in res.stdout
-    plan = json.loads((tmp_path / "spur" / "plan.json").read_text())
-    assert {t["camera_set"] for t in plan["tasks"]} == {"cam", "box_cam", "box_ref"}
-    assert {t["material"] for t in plan["tasks"]} == set(recipes.BARK_MATERIALS)
-    info = plan["scene_info"]
-    assert info["tree_kinds"] == ["trunk", "branch", "spur"]
-    assert info["camera_sets"]["cam"]["positions"] == [p for _h in range(6) for p in range(10)]
-    assert info["camera_sets"]["box_ref"] == {"positions": [0] * 6, "views": [3] * 6}
-    spur = tomllib.loads((ROOT / "datasets" / "paper_spur.toml").read_text())
-    assert spur["resolution"] == [1920, 1080] and spur["trees"]["generate"][0]["count"] == 100
-    res = run_process("dataset", "plan", ROOT / "datasets" / "paper_trunk.toml", "--trees", tmp_path / "nowhere",
-                      "--out", tmp_path / "trunk", "--no-estimate")
-    assert res.returncode == 2 and "--trees:" in res.stderr and "no such directory" in res.stderr
-    assert not (tmp_path / "trunk").exists()
-
-
 # ---------------------------------------------------------------------- real renders (Blender)
-
-SCENE = """schema = "orchardgen.scene/1"
-name = "{name}"
-[render]
-resolution = [320, 240]
-samples = 1
-[trellis]
-enabled = false
-[tree]
-tilt_deg = 17.143
-toward_camera = true
-kinds = {kinds}
-[box]
-frame_position = [0.444, 0.650]
-material = "noisy_metal"
-[camera_sets.front]
-[[camera_sets.front.shots]]
-type = "levels"
-heights = [0.6]
-distance = 2.0
-[camera_sets.oblique]
-[[camera_sets.oblique.shots]]
-type = "arc"
-heights = [0.5, 0.9]
-poses = 3
-half_angle_deg = 35.0
-distance = 1.6
-offset_max = 0.2
-offset_mode = "away"
-stereo_baseline = 0.1
-stereo_centre = true
-[camera_sets.normal]
-[[camera_sets.normal.shots]]
-type = "arc"
-heights = [0.6]
-poses = 2
-half_angle_deg = 40.0
-distance = 1.6
-offset_max = 0.3
-offset_mode = "row_normal"
-[camera_sets.boxed]
-box = true
-[[camera_sets.boxed.shots]]
-type = "levels"
-heights = [0.7]
-distance = 1.5
-orientation = "reference"
-"""
-
-
-def _scene(tmp, name, kinds):
-    p = tmp / f"{name}.toml"
-    p.write_text(SCENE.format(name=name, kinds=json.dumps(kinds)))
-    return p
-
-
-@pytest.fixture(scope="module")
-def renders(tmp_path_factory):
-    """The tiny tree, leaning, rendered whole and trunk-only (one Blender process each)."""
-    tmp = tmp_path_factory.mktemp("paper")
-    out = {}
-    for name, kinds, sets in (("full", ["trunk", "branch", "spur"], None), ("trunk", ["trunk"], ["front", "oblique"])):
-        d = render_jobs(tmp / name, _scene(tmp, name, kinds), sets=sets)
-        out[name] = {fid.split(".", 2)[2]: frames.read(d, fid) for fid in frames.list_ids(d)}
-    return out
-
-
-@pytest.mark.blender
-def test_lean_trunk_depth_falls_with_height(renders):
-    f = renders["full"]["front.0000.c"]
-    K, c2w, depth, labels = f["K"], f["cam2world"], f["depth"], f["labels"]
-    assert np.allclose(c2w[:3, 2], [0, 1, 0], atol=1e-6)  # level, facing +y
-    t2w = np.asarray(f["meta"]["tree_to_world"])
-    tree = model.load(TINY)
-    trunk = tree.kind == model.KINDS["trunk"]
-    ends = np.concatenate([tree.start[trunk], tree.end[trunk][-1:]])
-    axis = ends @ t2w[:3, :3].T + t2w[:3, 3]  # the trunk axis in the world, bottom to top
-    # Per image row, the nearest trunk pixel and its height; planar depth = y - y_camera for this camera.
-    rows, zs, ds = [], [], []
-    for v in np.unique(np.nonzero(labels == 1)[0]):
-        cols = np.nonzero(labels[v] == 1)[0]
-        u = cols[np.argmin(depth[v, cols])]
-        m = np.zeros_like(labels, bool)
-        m[v, u] = True
-        p = camera.backproject(K, c2w, depth, m)[0]
-        rows.append(v), zs.append(p[2]), ds.append(depth[v, u])
-    zs, ds = np.array(zs), np.array(ds)
-    sel = (zs > 0.1) & (zs < 1.1)
-    assert sel.sum() > 60
-    slope = np.polyfit(zs[sel], ds[sel], 1)[0]
-    # Expected: the axis's run towards the camera per metre of height (the lean, plus the tree's own bend),
-    # less the taper of the radius seen along the lean.
-    axis_slope = np.polyfit(axis[:, 2], axis[:, 1], 1)[0]
-    taper = np.polyfit(ends[:-1, 2], tree.radius_start[trunk], 1)[0] / math.cos(math.radians(TILT))
-    assert axis_slope == pytest.approx(-math.tan(math.radians(TILT)), abs=0.06)
-    assert slope == pytest.approx(axis_slope - taper, abs=0.015), (slope, axis_slope, taper)
-    # and the depth itself: the nearest surface at each height is the axis's depth less the radius
-    y_axis = np.interp(zs[sel], axis[:, 2], axis[:, 1])
-    r = np.interp(zs[sel], axis[:, 2], np.append(tree.radius_start[trunk], tree.radius_end[trunk][-1]))
-    expect = y_axis - c2w[1, 3] - r / math.cos(math.radians(TILT))
-    assert np.median(np.abs(ds[sel] - expect)) < 0.004
-
-
-@pytest.mark.blender
-def test_rendered_box_centre_and_offsets(renders):
-    f = renders["full"]["boxed.0000.c"]
-    H, W = f["labels"].shape
-    box = np.asarray(f["meta"]["box_to_world"])
-    face = box @ [0.0, 0.0, -0.075, 1.0]
-    uv = camera.project(f["K"], f["cam2world"], face[None, :3])[0]
-    assert np.hypot(uv[0] - 0.444 * (W - 1), uv[1] - 0.650 * (H - 1)) < 1.0
-    u, v = int(round(uv[0])), int(round(uv[1]))
-    assert f["labels"][v, u] == 4 and f["depth"][v, u] == pytest.approx(0.30, abs=1e-4)
-    assert f["cam2world"][2, 2] == pytest.approx(-math.sin(math.radians(1.8)), abs=1e-6)
-    # Offsets away from the tree, shared by the heights of a position (poses read back from Blender).
-    ob = {k: f for k, f in renders["full"].items() if k.startswith("oblique") and k.endswith(".c")}
-    assert len(ob) == 6
-    for shot in range(3):
-        low, high = ob[f"oblique.{shot:04d}.c"]["cam2world"], ob[f"oblique.{shot + 3:04d}.c"]["cam2world"]
-        assert np.allclose(low[:2, 3], high[:2, 3], atol=1e-5) and np.hypot(*low[:2, 3]) >= 1.6 - 1e-5
-        assert ob[f"oblique.{shot:04d}.c"]["meta"]["position"] == shot
-
-
-@pytest.mark.blender
-def test_rendered_row_normal_offsets_are_not_re_aimed(renders):
-    # The seed's offsets: along -y here (its world +y), the camera keeping the nominal pose's rotation.
-    for shot, angle in ((0, -40.0), (1, 40.0)):
-        f = renders["full"][f"normal.{shot:04d}.c"]
-        a = math.radians(angle)
-        nominal = np.array([1.6 * math.sin(a), -1.6 * math.cos(a), 0.6])
-        c2w = f["cam2world"]
-        d = c2w[:3, 3] - nominal
-        assert abs(d[0]) < 1e-5 and abs(d[2]) < 1e-5 and -0.3 - 1e-5 <= d[1] < -1e-3
-        aim = camera.look_at(nominal, np.array([0.0, 0.0, 0.6]))[:3, :3]
-        assert np.allclose(c2w[:3, :3], aim, atol=1e-5)  # still facing the trunk axis from the nominal place
-        # so the trunk axis is off the image centre's column: the offset moved the camera sideways too
-        uv = camera.project(f["K"], c2w, np.array([[0.0, 0.0, 0.6]]))[0]
-        assert abs(uv[0] - (f["K"][0, 2])) > 1.0
-
-
-@pytest.mark.blender
-def test_trunk_only_frames(renders):
-    full, trunk = renders["full"], renders["trunk"]
-    assert set(trunk) == {k for k in full if not k.startswith(("boxed", "normal"))}
-    occluded = 0
-    for key, t in trunk.items():
-        f = full[key]
-        assert t["meta"]["tree_kinds"] == ["trunk"] and f["meta"]["tree_kinds"] == ["trunk", "branch", "spur"]
-        assert not np.isin(t["labels"], [2, 3]).any()  # no branch or spur labels
-        seen = f["labels"] == 1
-        assert seen.sum() > 100
-        assert np.all(t["labels"][seen] == 1) and np.array_equal(t["depth"][seen], f["depth"][seen])
-        hidden = (t["labels"] == 1) & np.isin(f["labels"], [2, 3])  # trunk behind a branch in the full render
-        assert np.all(t["depth"][hidden] >= f["depth"][hidden])
-        occluded += int(hidden.sum())
-        assert np.array_equal(t["labels"] == 1, seen | hidden)
-    assert occluded > 0
-
-
-DATASET = """schema = "orchardgen.dataset/1"
-name = "paper_tiny"
-scene = "trunk.toml"
-camera_sets = ["oblique", "front"]
-materials = ["bark_brown"]
-gt_only = true
-resolution = [48, 36]
-seed = 1
-[trees]
-generate = [{arch = "tiny", count = 3, seed = 2}]
-"""
-
-
-@pytest.mark.blender
-def test_selecting_positions_views_and_seeded_splits(tmp_path):
-    _scene(tmp_path, "trunk", ["trunk"])
-    recipe = tmp_path / "paper_tiny.toml"
-    recipe.write_text(DATASET)
-    data = tmp_path / "data"
-    res = run_process("dataset", "build", recipe, "--out", data)
-    assert res.returncode == 0, res.stderr
-    ds = dataset.open(data)
-    assert ds.manifest["tree_kinds"] == ["trunk"]
-    assert ds.manifest["camera_sets"]["oblique"] == {"positions": [0, 1, 2] * 2, "views": [3] * 6}
-    for f in ds.frames(columns=["labels"]):
-        assert not np.isin(f["labels"], [2, 3]).any()
-    # cam[0:2]-style ranges: exactly the shots of those positions, every height and view
-    got = ds.frame_ids(camera_set="oblique[0:2]")
-    want = [i for i in ds.frame_ids(camera_set="oblique") if int(i.split(".")[3]) % 3 in (0, 1)]
-    assert got == want and len(got) == 3 * 2 * 2 * 3
-    entries = ds.select(camera_set=["oblique[0:2]", "front"])
-    assert sum(e["rows"] for e in entries) == len(got) + 3
-    assert [f["frame_id"] for e in entries for f in ds.rows(e, columns=["frame_id"])] == \
-        ds.frame_ids(camera_set=["oblique[0:2]", "front"])
-    assert {f["shot"] % 3 for f in ds.frames(camera_set="oblique[2]", columns=["shot"])} == {2}
-    with pytest.raises(InputError, match="has positions 0-2"):
-        ds.select(camera_set="oblique[1:5]")
-    # one view per rig, seeded per (tree, set, shot): the same every time and for each material
-    one = ds.frame_ids(camera_set="oblique", views="one-per-rig", view_seed=4)
-    assert len(one) == 3 * 6 and one == ds.frame_ids(camera_set="oblique", views="one-per-rig", view_seed=4)
-    rigs = {i.rsplit(".", 1)[0] for i in one}
-    assert len(rigs) == len(one)
-    e = ds.select(camera_set="oblique", views="one-per-rig", view_seed=4)
-    assert [x["rows"] for x in e] == [6, 6, 6]
-    others = {tuple(ds.frame_ids(camera_set="oblique", views="one-per-rig", view_seed=s)) for s in range(6)}
-    assert len(others) > 1
-    # seeded re-splits of the dataset's trees
-    for seed in (0, 1, 2, 3, 4):
-        a = select.resolve_splits(ds, split_seed=seed, split_trees=3, val_fraction=0.34, camera_set="oblique[0:1]")
-        b = select.resolve_splits(ds, split_seed=seed, split_trees=3, val_fraction=0.34, camera_set="oblique[0:1]")
-        assert a.trees == b.trees and a.record == b.record and len(a.trees["val"]) == 1
-        assert not set(a.trees["train"]) & set(a.trees["val"])
-        assert {x["tree_id"] for x in a.entries["val"]} == set(a.trees["val"])
-        assert a.record["split_seed"] == seed and a.record["trees"] == a.trees
-        assert all(x["rows"] == 6 for s in a.entries.values() for x in s)
-    plain = select.resolve_splits(ds)
-    assert plain.trees == {s: sorted(ds.splits[s]) for s in ("train", "val")} and plain.record["split_seed"] is None
-    with pytest.raises(InputError, match="--split-trees: only with --split-seed"):
-        select.resolve_splits(ds, split_trees=2)
-    # ... and the training loader reads the same selection (torch)
-    pytest.importorskip("torch")
-    from orchardgen.train.data import ShardFrames
-
-    sf = ShardFrames(data, "val", size=28, train=False, camera_sets=["oblique[0:2]"], split_seed=1, split_trees=3,
-                     val_fraction=0.34, views="one-per-rig", view_seed=0)
-    val = select.split_seed(ds.trees, 1, 3, 0.34)[1]
-    ids = [s["frame_id"] for s in sf]
-    assert len(sf) == len(ids) == 4 * len(val) and {i.split(".")[0] for i in ids} == set(val)
-    assert len({i.rsplit(".", 1)[0] for i in ids}) == len(ids) and {int(i.split(".")[3]) % 3 for i in ids} == {0, 1}
-    assert sf.split_record["trees"]["val"] == val
-    s = next(iter(ShardFrames(data, "train", size=28, train=False, all_mask=True)))  # target "all"
-    d = s["depth"].numpy()
-    assert s["masks"].shape[0] == 5 and np.array_equal(s["masks"][4].numpy(), (d >= 0.05) & (d <= 20.0))
-    assert s["masks"][4].sum() > s["masks"][1].sum() > 0
 
 
 def test_paper_da2_config_is_the_seeds_fp32_range_and_spur_target():

@@ -9,19 +9,7 @@ import pytest
 from orchardgen.documents.calibration import Calibration
 from orchardgen.documents.sweep import SweepBest
 from orchardgen.errors import InputError
-from tests.helpers import calibration_json, run_process
-
-
-def _written(tmp_path, **edits):
-    p = tmp_path / "calib.json"
-    Calibration.of({k: v for k, v in calibration_json(**edits).items() if k != "schema"}).write(p)
-    return p
-
-
-def _edit(p, fn):
-    doc = json.loads(p.read_text())
-    fn(doc)
-    p.write_text(json.dumps(doc))
+from tests.helpers.documents import _edit, _sweep_best, _written
 
 
 def test_a_written_calibration_reads_back(tmp_path):
@@ -54,30 +42,6 @@ def test_renamed_key_refused_by_every_reader(tmp_path, edit, needle):
     assert str(e.value).startswith("--calib: ") and needle in str(e.value) and "\n" not in str(e.value)
 
 
-def test_cli_refuses_a_renamed_calibration_key(tmp_path):
-    p = _written(tmp_path)
-    _edit(p, lambda d: d.update(globl=d.pop("global")))
-    res = run_process("calibrate", "apply", tmp_path, "--calib", p, "--pred", "a", "--name", "b")
-    assert res.returncode == 2 and "Traceback" not in res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("orchardgen: error: --calib: ") and "globl: unknown key" in lines[0]
-
-
-def _sweep_best(**edits) -> dict:
-    row = {"winsor_lo": 0.0, "winsor_hi": 100.0, "erosion": 0, "min_gt_std": 0.0, "space": "depth", "alpha": 1.0,
-           "beta": 0.0, "fit_pixels": 10, "fit_pixels_left_out": 0, "fit_frames": 1, "val_rmse_per_image": 0.1,
-           "val_rmse_pooled": 0.1, "val_pixels": 10, "val_invalid_pixels": 0, "val_invalid_fraction": 0.0}
-    doc = {"pred": "rel", "kind": "relative", "mask": "trunk", "configurations": 1, "depth_kind": "planar",
-           "floor_m": 1e-3, "selected_by": "val_rmse_per_image", "averaging": "", "frames_with_prediction": 2,
-           "frames_missing_prediction": 0, "train_frames": 1, "val_frames": 1,
-           "uncalibrated_val_rmse_per_image": None, "uncalibrated_val_rmse_pooled": None,
-           "uncalibrated_val_invalid_pixels": 0, "uncalibrated_val_invalid_fraction": 0.0,
-           "calibrated_val_rmse_per_image": float("nan"), "calibrated_val_rmse_pooled": 0.1,
-           "best_preprocessing_val_rmse_per_image": 0.1, "best_preprocessing_val_rmse_pooled": 0.1, "best": row,
-           "split_draw": None, "provenance": {}}
-    return {**doc, **edits}
-
-
 def test_study_tables_refuse_a_renamed_key_instead_of_a_gap(tmp_path):
     """The study's calibration table reads each sweep's best.json through its document: a renamed key stops
     the tables with the file and the key named, never an empty cell."""
@@ -96,18 +60,6 @@ def test_study_tables_refuse_a_renamed_key_instead_of_a_gap(tmp_path):
     _edit(p, lambda d: d["best"].update(val_rmse=d["best"].pop("val_rmse_per_image")))
     with pytest.raises(InputError, match=r"best.json: best.val_rmse: unknown key"):
         spec.build()
-
-
-def test_sweep_best_refused_by_fit_and_anchor(tmp_path):
-    p = tmp_path / "best.json"
-    p.write_text(json.dumps({"best": _sweep_best()["best"]}))  # an older best.json: no schema
-    for args in (("calibrate", "fit", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "c.json"),
-                 ("anchor", "sweep", tmp_path, "--pred", "a", "--best", p, "--out", tmp_path / "a.json")):
-        res = run_process(*args)
-        lines = res.stderr.strip().splitlines()
-        assert res.returncode == 2 and len(lines) == 1, res.stderr
-        assert "--best: " in lines[0] and "schema: expected 'orchardgen.sweep-best/1'" in lines[0]
-    assert not (tmp_path / "c.json").exists() and not (tmp_path / "a.json").exists()
 
 
 def test_prediction_manifest_refuses_unknown_and_missing_keys(tmp_path):

@@ -113,17 +113,28 @@ def test_conftest_files_hold_only_fixtures_and_hooks():
     assert bad == []
 
 
+def _parametrized(fn: ast.AST) -> set[str]:
+    """The argument names a function's @pytest.mark.parametrize decorators give (not fixtures)."""
+    out = set()
+    for d in getattr(fn, "decorator_list", []):
+        if isinstance(d, ast.Call) and ast.unparse(d.func).endswith("parametrize") and d.args:
+            first = d.args[0]
+            if isinstance(first, ast.Constant) and isinstance(first.value, str):
+                out |= {x.strip() for x in first.value.split(",")}
+    return out
+
+
 def test_unit_tests_render_nothing_and_start_no_process():
-    conftests = [_parse(p) for p in TESTS.rglob("conftest.py")]
-    rendering = rendering_fixtures(conftests)
-    assert {"ref", "slurm_cluster"} <= rendering  # the check sees the session render and the cluster
+    visible = [_parse(p) for p in (TESTS / "conftest.py", TESTS / "unit" / "conftest.py") if p.is_file()]
+    rendering = rendering_fixtures(visible)
+    assert {"ref", "seq"} <= rendering  # the check sees the session renders
     bad = {}
     for p in sorted((TESTS / "unit").rglob("*.py")):
         tree = _parse(p)
-        local = rendering | rendering_fixtures([tree])
+        local = rendering | rendering_fixtures(visible + [tree])
         found = _starts_processes(tree)
         for fn in _functions(tree):
-            found |= {f"fixture {a.arg}" for a in fn.args.args if a.arg in local}
+            found |= {f"fixture {a.arg}" for a in fn.args.args if a.arg in local - _parametrized(fn)}
         if found:
             bad[p.name] = sorted(found)
     assert bad == {}
@@ -145,6 +156,8 @@ def test_the_process_check_sees_processes_and_rendering_fixtures():
                      "@pytest.fixture\ndef packed(rendered):\n    return rendered\n@pytest.fixture\ndef plain():\n"
                      "    return 1\n")
     assert rendering_fixtures([tree]) == {"rendered", "packed"}
+    assert _parametrized(ast.parse("@pytest.mark.parametrize('ref, n', [(1, 2)])\ndef test_x(ref, n):\n    pass").body[0]) \
+           == {"ref", "n"}
     assert _starts_processes(ast.parse("import subprocess as sp\nsp.run(['ls'])")) == {"subprocess"}
     assert _starts_processes(ast.parse("def f():\n    import bpy")) == {"bpy"}
     assert _starts_processes(ast.parse("from tests.helpers import run_process\nrun_process('x')")) == \

@@ -7,25 +7,7 @@ import pytest
 from orchardgen.errors import InputError
 from orchardgen.trees import model
 from tests.helpers import ROOT
-
-
-def _doc(**over):
-    doc = {
-        "schema": "orchardgen.tree/1", "tree_id": "t1", "architecture": "other", "units": "m",
-        "frame": dict(model.FRAME), "source": {"made_by": "hand"},
-        "cylinders": [
-            {"id": 10, "kind": "trunk", "part": "trunk_1", "parent": None, "start": [0, 0, 0], "end": [0, 0, 0.5],
-             "radius_start": 0.02, "radius_end": 0.018},
-            {"id": 11, "kind": "trunk", "part": "trunk_1", "parent": 10, "start": [0, 0, 0.5], "end": [0, 0, 1.0],
-             "radius_start": 0.018, "radius_end": 0.015},
-            {"id": 12, "kind": "branch", "part": "branch_1", "parent": 11, "start": [0, 0, 0.7],
-             "end": [0.4, 0, 0.9], "radius_start": 0.01, "radius_end": 0.006},
-            {"id": 13, "kind": "spur", "part": "spur_1", "parent": 12, "start": [0.2, 0, 0.8],
-             "end": [0.2, 0.05, 0.85], "radius_start": 0.005, "radius_end": 0.003},
-        ],
-    }
-    doc.update(over)
-    return doc
+from tests.helpers.trees import _doc, _reference_dumps, _set, _write_case
 
 
 def test_round_trip_preserves_everything(tmp_path):
@@ -52,16 +34,6 @@ def test_info_figures():
     assert s["height_m"] == pytest.approx(1.0 + 0.015, abs=1e-4)  # top end plus its radius
     assert s["total_length_m"] == pytest.approx(0.5 + 0.5 + math.hypot(0.4, 0.2) + math.hypot(0.05, 0.05), abs=1e-4)
     assert s["bbox_min_m"][0] == pytest.approx(-0.02, abs=1e-4)
-
-
-def _set(path, value):
-    def edit(doc):
-        target = doc
-        for k in path[:-1]:
-            target = target[k]
-        target[path[-1]] = value
-        return doc
-    return edit
 
 
 def _cyclic(doc):
@@ -118,15 +90,6 @@ MALFORMED = [
 ]
 
 
-def _write_case(tmp_path, name, case):
-    path = tmp_path / f"{name}.json"
-    if isinstance(case, str):
-        path.write_text(case)
-    else:
-        path.write_text(json.dumps(case(_doc())))  # json writes NaN/Infinity literals as Python does
-    return path
-
-
 @pytest.mark.parametrize("name,case,fragment", MALFORMED, ids=[m[0] for m in MALFORMED])
 def test_malformed_rejected_by_loader(tmp_path, name, case, fragment):
     path = _write_case(tmp_path, name, case)
@@ -149,15 +112,6 @@ def test_malformed_rejected_by_cli_with_exit_2_and_nothing_written(cli, tmp_path
         assert len(lines) == 1 and lines[0].startswith("orchardgen: error: ") and fragment in lines[0]
         assert "Traceback" not in res.output
     assert not (tmp_path / "out").exists()
-
-
-def test_malformed_in_a_fresh_process_has_no_traceback(tmp_path):
-    from tests.helpers import run_process
-
-    path = _write_case(tmp_path, "neg", _set(["cylinders", 3, "radius_start"], -0.01))
-    res = run_process("trees", "validate", path)
-    assert res.returncode == 2
-    assert res.stderr.strip() == f"orchardgen: error: {path}: cylinders[3].radius_start: must be > 0, got -0.01"
 
 
 def test_missing_path_and_directory(cli, tmp_path):
@@ -186,15 +140,6 @@ def test_info_cli_text_and_json(cli):
     assert s["tree_id"] == "tiny_s0_000" and sum(s["counts"].values()) == s["cylinders"]
 
 
-def _reference_dumps(tree) -> str:
-    """The canonical text as the encoder writes :func:`model.to_document`: the definition model.dumps keeps."""
-    doc = model.to_document(tree)
-    cyls = doc.pop("cylinders")
-    head = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
-    body = ",\n".join("    " + json.dumps(c, separators=(", ", ": "), allow_nan=False) for c in cyls)
-    return head[:-2] + ',\n  "cylinders": [\n' + body + "\n  ]\n}\n"
-
-
 BUNDLED_TREES = sorted((ROOT / "trees").glob("*.json"))
 
 
@@ -209,22 +154,6 @@ def test_dumps_is_the_documents_encoding_and_loads_checks_columns_as_records(pat
         assert a.dtype == b.dtype and np.array_equal(a, b), f
     assert (tree.part, tree.source, tree.tree_id, tree.architecture) == \
         (slow.part, slow.source, slow.tree_id, slow.architecture)
-
-
-def test_dumps_rounds_what_is_not_yet_rounded():
-    """Unrounded, large, tiny and negative-zero values: the same text as the encoder's, and no NaN written."""
-    rng = np.random.default_rng(5)
-    tree = model.load(ROOT / "trees" / "tiny_s0_000.json")
-    for scale in (1e-9, 1e-3, 1.0, 1e3, 1e5, 1e6, 3e7, 1e12):
-        tree.start = rng.normal(size=tree.start.shape) * scale
-        tree.end = tree.start + rng.normal(size=tree.start.shape) * scale + 1
-        tree.radius_start = np.abs(rng.normal(size=len(tree))) * scale + 1e-3
-        tree.start[0, 0] = -0.0
-        tree.end[0, 1] = 0.1 + 0.2
-        assert model.dumps(tree) == _reference_dumps(tree), scale
-    tree.end[1, 2] = np.nan
-    with pytest.raises(ValueError):
-        model.dumps(tree)
 
 
 def test_unusual_values_take_the_one_by_one_checks():
