@@ -67,11 +67,12 @@ lint: setup
 test: setup lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-# The fast loop: every test that renders nothing and needs no cluster (no Blender, no SLURM).
+# The fast loop: tests/unit (no Blender, no process started; tests/render and tests/e2e are left out).
 test-fast: setup
-	$(PY) -m pytest -q -m "not blender and not slow and not slurm" $(PYTEST_ARGS)
+	$(PY) -m pytest -q tests/unit $(PYTEST_ARGS)
 
-# The render tests on Blender 4.2 LTS, in a venv of their own.
+# The tests that start Blender (marker `blender`: tests/render and the e2e tests that render) on Blender 4.2 LTS,
+# in a venv of their own.
 $(VENV42)/.installed: pyproject.toml
 	@test -x $(VENV42)/bin/python || $(PYTHON) -m venv $(VENV42)
 	$(VENV42)/bin/python -m pip install --quiet --upgrade pip==24.3.1

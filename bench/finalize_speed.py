@@ -4,7 +4,7 @@ The per-position set of bench/scale_plan.py (100 trees x 4 barks x 19 camera set
 one``, the default: one view at one height per set, 7,600 frames; ``--frames paper``: 6 heights x views c, l,
 r, 136,800 frames) is planned, and every task is finished without Blender: one task's frames are
 synthetic (random RGB, depth and labels at 24x16 with a valid K, pose and lens: the frames of
-tests/test_columns.py), written by the shard writer; each of the 7,600 tasks gets a shard of those rows under
+tests/unit/test_columns.py), written by the shard writer; each of the 7,600 tasks gets a shard of those rows under
 its own ids and a sidecar (bench/scale_plan.fabricate), and each shard is checked on its own and stamped as
 ``run_task`` does when a task is done. Then, through the CLI (process start included):
 

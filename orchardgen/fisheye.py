@@ -1,7 +1,7 @@
 """Fisheye cameras as Cycles renders them (numpy only): projection, unprojection, and the conversion of
 OpenCV fisheye (Kannala–Brandt) calibrations to Cycles' lens polynomial.
 
-Conventions, measured on Cycles renders (tests/test_fisheye.py): camera frame as OpenCV (x right, y down,
+Conventions, measured on Cycles renders (tests/render/test_fisheye.py): camera frame as OpenCV (x right, y down,
 z forward); θ is the angle from the optical axis, φ = atan2(y, x); the image centre is the principal point
 ``((W−1)/2, (H−1)/2)`` (pixel centres); the depth of a fisheye frame is the **range** along the ray.
 

@@ -1,7 +1,7 @@
 """Write docs/cli.md: every orchardgen command in one table, from the click tree itself.
 
     python tools/cli_doc.py            # rewrite docs/cli.md
-    python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/test_docs.py)
+    python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/unit/test_docs.py)
 """
 
 from __future__ import annotations

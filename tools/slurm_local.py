@@ -10,7 +10,7 @@ Everything lives under DIR: the configuration (this host as the only node, its C
 ``proctrack/linuxproc``, ``task/none``, ``select/cons_tres``, two fake GPUs as a generic resource so that GPU
 requests can be read back), a munge key and socket of its own, state, spool and log folders, and a job
 completion log (``jobcomp/filetxt``) instead of accounting. Nothing in /etc is changed. The test suite's
-``slurm_cluster`` fixture (tests/slurm_cluster.py) uses the same functions. Independent of orchardgen.
+``slurm_cluster`` fixture (tests/e2e/conftest.py) uses the same functions. Independent of orchardgen.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 The same checks are available for numbers read from files (:func:`finite`), so a calibration JSON and an
 option go through one rule.
 
-**Every numeric option has a range, stated once** (tests/test_trust.py walks every command): an option that
+**Every numeric option has a range, stated once** (tests/e2e/test_trust.py walks every command): an option that
 overrides a configuration field takes its type from the field (:func:`from_field`: the field's ``lo``/``hi``,
 so the TOML key and the option share one range); any other option uses :func:`count` or
 :class:`FiniteFloat` with both bounds. Where a field states no upper bound, integers stop at

@@ -14,7 +14,7 @@ size (``640x360``, ...), the largest group first, each with its own splits.
 
 Written with pyarrow alone (the ``datasets`` package is not needed to export): the Arrow types are the storage
 types of the features (``Image``: struct<bytes, path>; ``Array2D``: list<list<T>>), checked against ``datasets``
-in tests/test_export_formats.py.
+in tests/render/test_export_formats.py.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: recipe → (plan sha256, sha256 of plan.json's text, sha256 of the trees' canonical texts), made by the code
 #: before the planning speed-ups (commit d62a62f). The tiny recipe's were made again when the generator's
-#: lengths stopped going through the BLAS dot product (tests/test_procedural.py): the old values were those of
+#: lengths stopped going through the BLAS dot product (tests/unit/test_procedural.py): the old values were those of
 #: a machine whose BLAS fuses multiply-adds (plan 4d0a48c8…); these are every machine's.
 EXPECTED = {
     "datasets/default.toml": ("aae5c2e28887de9402fb1400cb58c96eb321ee5dc47cae16105117e539da3209",

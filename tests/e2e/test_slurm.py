@@ -1,4 +1,4 @@
-"""``dataset submit`` on a real scheduler (the one-node cluster of tests/slurm_cluster.py): both routes build
+"""``dataset submit`` on a real scheduler (the one-node cluster of tests/e2e/conftest.py): both routes build
 datasets byte-identical to a local build (one CPU per task on both sides: the thread count is in every frame),
 resources are read back from the scheduler, bad requests submit nothing, a cancelled task and a timed-out task
 are resubmitted, and a task preempted with SIGTERM ends its frame, exits 75, is requeued and resumes."""

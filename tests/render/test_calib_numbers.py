@@ -1,7 +1,7 @@
 """The calibration study's numbers (issue 14): invalid pixels scored at the floor and counted in calibrate
 fit/sweep/apply, anchor and eval; RMSE per image and pooled; depth kinds and lenses checked; provenance
 checked; eval of two sets on the frames they share. Rendered data (the session's tiny dataset) where the
-numbers matter, synthetic shards (tests/test_columns.py) for the checks.
+numbers matter, synthetic shards (tests/unit/test_columns.py) for the checks.
 
 Here: the tests of it that render with Blender or need a rendered dataset (some through the CLI in a
 process); the rest is in tests/unit/test_calib_numbers.py.

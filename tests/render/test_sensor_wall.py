@@ -1,4 +1,4 @@
-"""Passive stereo (SGBM, ``zed2i`` preset) on a **rendered** textured wall (issue 19's first test; tests/test_sensors.py
+"""Passive stereo (SGBM, ``zed2i`` preset) on a **rendered** textured wall (issue 19's first test; tests/render/test_sensors.py
 does the same on synthesised pairs).
 
 The scene (tests/data/sensor_wall_scene.toml) is a 0.12 m stereo rig (320×240, 35 mm lens: f ≈ 311 px) in front of a

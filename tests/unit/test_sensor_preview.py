@@ -1,6 +1,6 @@
 """Sensor previews (orchardgen.preview.sensor_sheet, dataset.gallery.write_sensor_gallery): one colour scale for
 the perfect and the sensor depth, holes in their own colour, the signed error; written atomically (no Blender:
-synthetic maps; the CLI's previews of a rendered rig are in tests/test_sensor_wall.py)."""
+synthetic maps; the CLI's previews of a rendered rig are in tests/render/test_sensor_wall.py)."""
 
 import numpy as np
 
