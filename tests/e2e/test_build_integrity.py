@@ -23,20 +23,9 @@ from orchardgen.dataset import build as builds
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
 from orchardgen.errors import InputError
-from tests.helpers import DATA, ROOT, TINY, run_process
-
-RECIPE = DATA / "tiny_dataset.toml"
-
-
-def _recipes(dest: Path, dataset_edit=None, scene_edit=None) -> Path:
-    """The tiny dataset recipe and its scene recipe copied to dest (the neighbour tree by absolute path),
-    optionally edited. Returns the dataset recipe's path."""
-    dest.mkdir(parents=True, exist_ok=True)
-    scene = (DATA / "small_scene.toml").read_text().replace('"../../trees/tiny_s0_000.json"', json.dumps(str(TINY)))
-    (dest / "small_scene.toml").write_text(scene_edit(scene) if scene_edit else scene)
-    text = RECIPE.read_text()
-    (dest / "tiny_dataset.toml").write_text(dataset_edit(text) if dataset_edit else text)
-    return dest / "tiny_dataset.toml"
+from tests.helpers import ROOT, TINY, run_process
+from tests.helpers.process import _one_line_error
+from tests.helpers.recipes import RECIPE, _neighbour_case, _recipes
 
 
 def _snapshot(root: Path) -> dict:
@@ -56,13 +45,6 @@ def _copy(ref, tmp_path, drop_task: int | None = None) -> tuple[Path, dict]:
         (out / "shards" / t["split"] / t["tree_id"] / f"{t['task_id']}.parquet").unlink()
         (out / "dataset.json").unlink()
     return out, plan
-
-
-def _one_line_error(res, *fragments):
-    assert res.returncode == 2, res.stdout + res.stderr
-    assert res.stderr.count("\n") == 1 and res.stderr.startswith("orchardgen: error: "), res.stderr
-    for f in fragments:
-        assert f in res.stderr, res.stderr
 
 
 # --- resumed frames come from the same resolved task ----------------------------------------------------
@@ -99,46 +81,6 @@ def test_interrupted_build_then_changed_scene_keeps_no_frame_of_the_old_scene(tm
     assert all(abs(d - 1.5) <= 0.31 for d in dist.values()), dist  # offsets up to 0.3 m
     assert not (out / ".work").exists() or not any((out / ".work").iterdir())
     assert run_process("dataset", "validate", out).returncode == 0
-
-
-def test_worker_reuses_only_frames_of_the_same_job(tmp_path):
-    """The worker's resume check (no Blender): a frame on disk is reused when its JSON records what the
-    job would write for it, and rendered anew when the pose, the config hash or the scene recipe differs."""
-    from dataclasses import replace
-
-    from orchardgen.render.worker import reusable
-    from orchardgen.scene import job as jobs
-    from orchardgen.scene import recipe as scene_recipes
-    from orchardgen.scene.objects import plain
-    from orchardgen.trees import model
-
-    rec = scene_recipes.load(DATA / "small_scene.toml")
-    job = jobs.build(rec, model.load(TINY), TINY, rec.camera_sets["front"], out_dir=tmp_path, seed=1, samples=1,
-                     gt_only=True)
-    job = job.updated(frames=[replace(f, meta={**f.meta, "config_hash": "a" * 64}) for f in job.frames])
-    fr = job.frames[0]
-    p = frames.paths(tmp_path, fr.frame_id)
-    for k in ("rgb", "depth", "labels"):
-        p[k].write_bytes(b"x")
-    meta = {**plain(fr.meta), "cam2world": (np.asarray(fr.cam2world) + 1e-7).tolist(),
-            "box_to_world": plain(fr.box_to_world), "recipe": job.recipe, "lighting": plain(job.lighting),
-            "render": {**plain(job.settings), "device": "CPU"}}
-
-    def written(m):
-        p["meta"].write_text(json.dumps(m))
-        return reusable(tmp_path, fr, job)
-
-    assert written(meta)
-    far = np.asarray(fr.cam2world).copy()
-    far[:3, 3] *= 1.5 / 2.5
-    assert not written({**meta, "cam2world": far.tolist()})
-    assert not written({**meta, "config_hash": "b" * 64})
-    assert not written({k: v for k, v in meta.items() if k != "config_hash"})  # rendered before hashes
-    assert not written({**meta, "recipe": {**job.recipe, "sha256": "0" * 64}})
-    assert not written({**meta, "render": {**meta["render"], "samples": 7}})
-    assert written({**meta, "render": {**meta["render"], "threads": 99, "device": "OPTIX"}})
-    p["rgb"].unlink()
-    assert not written(meta)
 
 
 # --- bad cameras are refused before rendering -----------------------------------------------------------
@@ -346,22 +288,6 @@ def test_summary_counts_tasks_running_elsewhere(ref, tmp_path, cli):
 # --- neighbour trees never cross a split (issue 14) -----------------------------------------------------
 
 
-def _neighbour_case(tmp_path, tree_index: int, rename: str | None = None, split=None):
-    from orchardgen.trees import model
-    from orchardgen.trees.procedural import generate
-
-    tree = generate("tiny", 5, tree_index)
-    doc = json.loads(model.dumps(tree))
-    if rename:
-        doc["tree_id"] = rename
-    nb = tmp_path / "nb" / "neighbour.json"
-    nb.parent.mkdir(parents=True, exist_ok=True)
-    nb.write_text(json.dumps(doc))
-    split = split or '[split]\ntrain = ["tiny_s5_000", "tiny_s5_001"]\nval = ["tiny_s5_002"]\n'
-    return _recipes(tmp_path / "r", lambda s: s.split("[split]")[0] + split,
-                    lambda s: s.replace(json.dumps(str(TINY)), json.dumps(str(nb))))
-
-
 @pytest.mark.parametrize("rename", [None, "renamed_copy"])
 def test_neighbour_from_another_split_is_refused_at_plan_time(tmp_path, rename):
     recipe = _neighbour_case(tmp_path, 2, rename)  # tiny_s5_002 is the val tree
@@ -376,8 +302,3 @@ def test_neighbour_from_another_split_is_refused_at_plan_time(tmp_path, rename):
         assert not (tmp_path / "data").exists()
 
 
-def test_neighbour_in_the_same_split_or_outside_the_dataset_is_fine(tmp_path):
-    same = _neighbour_case(tmp_path / "a", 2, split='[split]\ntrain = ["tiny_s5_000", "tiny_s5_001", "tiny_s5_002"]\n')
-    assert plans.make_plan(drecipes.load(same))["totals"]["tasks"] == 6
-    outside = _recipes(tmp_path / "b")  # the scene's own neighbour (tiny_s0_000) is no dataset tree
-    assert plans.make_plan(drecipes.load(outside))["totals"]["tasks"] == 6

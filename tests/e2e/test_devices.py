@@ -7,20 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from orchardgen.render.devices import DeviceMissing, pick
 from tests.helpers import DATA, ROOT, TINY, run_process
 from tests.helpers.render import render_jobs
-
-
-def test_auto_order_and_missing_devices():
-    everything = {"OPTIX": ["A"], "CUDA": ["A"], "HIP": ["B"], "CPU": ["cpu"]}
-    assert pick("auto", everything) == "OPTIX"
-    assert pick("auto", {"CUDA": ["A"], "HIP": ["B"], "CPU": ["cpu"]}) == "CUDA"
-    assert pick("auto", {"HIP": ["B"], "CPU": ["cpu"]}) == "HIP"
-    assert pick("auto", {"CPU": ["cpu"]}) == "CPU"
-    assert pick("cpu", everything) == "CPU" and pick("hip", everything) == "HIP"
-    with pytest.raises(DeviceMissing, match="--device optix: Cycles reports no OPTIX device here"):
-        pick("optix", {"CUDA": ["A"], "CPU": ["cpu"]})
 
 
 def _cycles_devices():

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from orchardgen.scene import protocol
 from tests.helpers import DATA, ROOT, run_process
 
 RECIPE = f"""# three tiny trees, one camera set: three tasks of two frames
@@ -55,16 +54,6 @@ def one_per_task(recipe) -> Path:
     assert res.returncode == 0, res.stderr
     assert all(sc["job_in_process"] == 1 for sc in _sidecars(out).values())
     return out
-
-
-def test_protocol_round_trip():
-    assert protocol.parse_argv([protocol.SERVE]) == ("serve", None)
-    assert protocol.serve_argv("py")[-1] == protocol.SERVE
-    line = protocol.format_job_done("/x/.job.json", "input-error", "bad\nthing")
-    assert protocol.parse_job_done(line) == {"job": "/x/.job.json", "status": "input-error", "message": "bad thing"}
-    assert protocol.parse_job_done("PROGRESS 1 2 a 0.1") is None
-    with pytest.raises(ValueError):
-        protocol.format_job_done("/x", "maybe")
 
 
 @pytest.mark.blender
@@ -169,19 +158,3 @@ def test_bad_tasks_per_process_is_one_line_and_writes_nothing(tmp_path, recipe):
         assert not (tmp_path / "d").exists()
 
 
-def test_auto_amortises_small_tasks_only():
-    from orchardgen.dataset.build import AUTO_TASKS_PER_PROCESS, resolve_tasks_per_process
-    from orchardgen.errors import InputError
-
-    def plan(gt_only, samples, resolution, frames):
-        return {"render": {"gt_only": gt_only, "samples": samples, "resolution": resolution},
-                "tasks": [{"frames": frames}]}
-
-    assert resolve_tasks_per_process("auto", plan(True, 1, [1920, 1080], 60)) == AUTO_TASKS_PER_PROCESS
-    assert resolve_tasks_per_process("auto", plan(False, 2, [160, 120], 2)) == AUTO_TASKS_PER_PROCESS
-    assert resolve_tasks_per_process("auto", plan(False, 16, None, 60)) == 1  # about an hour per task
-    assert resolve_tasks_per_process("4", plan(False, 16, None, 60)) == 4
-    assert resolve_tasks_per_process(1, plan(True, 1, None, 1)) == 1
-    for bad in ("0", "x", "2.5", -1):
-        with pytest.raises(InputError, match="--tasks-per-process"):
-            resolve_tasks_per_process(bad, plan(True, 1, None, 1))

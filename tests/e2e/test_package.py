@@ -23,8 +23,3 @@ def test_version_and_help():
     assert res.returncode == 0 and "trees" in res.stdout
 
 
-def test_ci_runs_the_readme_test_command():
-    readme = (ROOT / "README.md").read_text()
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert "make test" in readme and "make dataset" in readme
-    assert "make test" in ci

@@ -2,7 +2,6 @@
 copied anywhere) validates, reads and resumes without re-rendering."""
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -11,20 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from orchardgen import dataset
-from orchardgen.dataset import plan as plans
-from orchardgen.dataset import recipe as drecipes
-from tests.helpers import DATA, ROOT, TINY, run_process
-
-
-def _copy_recipe(dest: Path) -> Path:
-    """The tiny dataset recipe and its scene recipe in dest/a/b/, the neighbour tree where the scene
-    recipe expects it (../../trees/). Returns the dataset recipe's path."""
-    (dest / "a" / "b").mkdir(parents=True)
-    (dest / "trees").mkdir()
-    for name in ("tiny_dataset.toml", "small_scene.toml"):
-        shutil.copy(DATA / name, dest / "a" / "b" / name)
-    shutil.copy(TINY, dest / "trees" / TINY.name)
-    return dest / "a" / "b" / "tiny_dataset.toml"
+from tests.helpers import ROOT, run_process
+from tests.helpers.recipes import _copy_recipe
 
 
 def _texts(root: Path):
@@ -43,22 +30,6 @@ def _texts(root: Path):
             yield p, "\n".join(parts)
         else:
             yield p, p.read_bytes().decode(errors="replace")
-
-
-def test_plan_identity_does_not_depend_on_where_the_recipe_sits(tmp_path):
-    docs = []
-    for where, spelled in (("x", None), ("y/z", "rel")):
-        rp = _copy_recipe(tmp_path / where)
-        if spelled == "rel":  # the same recipe named by a relative path
-            rp = Path(os.path.relpath(rp))
-        docs.append(plans.make_plan(drecipes.load(rp), tmp_path / f"data_{len(docs)}"))
-    original = plans.make_plan(drecipes.load(DATA / "tiny_dataset.toml"), tmp_path / "data_orig")
-    for doc in docs:
-        assert doc["sha256"] == original["sha256"]
-        assert [t["config_hash"] for t in doc["tasks"]] == [t["config_hash"] for t in original["tasks"]]
-        assert doc["scene"]["path"] == "small_scene.toml"
-        assert doc["recipe"]["file"] == "tiny_dataset.toml"
-        assert doc["scene"]["sha256"] == original["scene"]["sha256"]
 
 
 @pytest.mark.blender

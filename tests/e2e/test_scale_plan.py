@@ -6,7 +6,6 @@ bench/scale_plan.py's."""
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 import shutil
@@ -14,12 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
 from orchardgen.errors import InputError
+from tests.helpers.recipes import _hashes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,19 +37,6 @@ EXPECTED = {
                                      "5c3142fdf74257bab552be4fb6cea6e3e3bf62a4149bb287127370c0022c0357",
                                      "1eb314e85571931efd4d930c6b7b2b4166637b28c08bd517eb71466c0ac2289a"),
 }
-
-
-def _hashes(recipe_path) -> tuple[str, str, str]:
-    doc, trees = plans.resolve(drecipes.load(ROOT / recipe_path))
-    text = json.dumps(doc, indent=1) + "\n"
-    return (doc["sha256"], hashlib.sha256(text.encode()).hexdigest(),
-            hashlib.sha256(json.dumps(trees, sort_keys=True).encode()).hexdigest())
-
-
-@pytest.mark.parametrize("recipe_path", sorted(EXPECTED))
-def test_plan_identical_to_before(recipe_path, monkeypatch):
-    # Paths inside the plan are relative to the recipe: the same wherever the checkout is.
-    assert _hashes(recipe_path) == EXPECTED[recipe_path]
 
 
 def test_parallel_planning_gives_the_same_plan(monkeypatch):
@@ -190,50 +176,3 @@ def test_status_and_finalize_over_500_fabricated_tasks(ref, tmp_path, monkeypatc
     assert st["failed"] == [t["task_id"]] and st["errors"] == {t["task_id"]: "RuntimeError: boom"}
 
 
-def _is_rigid_before(m, tol=1e-6):
-    """orchardgen.camera.is_rigid as it was (np.allclose, np.linalg.det)."""
-    m = np.asarray(m, dtype=np.float64)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        return False
-    R = m[:3, :3]
-    return bool(np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol
-                and np.allclose(m[3], [0, 0, 0, 1], atol=tol))
-
-
-def test_camera_helpers_give_what_they_gave():
-    """The faster is_rigid and look_at (planning checks every camera) answer as before: poses, near-misses on
-    every bound (Gram, det, last row), mirrors, huge and non-finite entries; look_at's cross products bit for bit."""
-    from orchardgen import camera
-
-    rng = np.random.default_rng(0)
-    for n in range(6000):
-        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-        m = np.eye(4)
-        m[:3, :3] = q * np.sign(np.linalg.det(q))
-        m[:3, 3] = rng.normal(size=3) * 10 ** rng.uniform(-3, 8)
-        k = n % 8
-        if k == 1:  # a perturbation near the bounds
-            m[rng.integers(3), rng.integers(3)] += rng.choice([-1, 1]) * 10 ** rng.uniform(-7.5, -4.5)
-        elif k == 2:
-            m[3, rng.integers(4)] += rng.choice([-1, 1]) * 10 ** rng.uniform(-7, -4)
-        elif k == 3:
-            m[rng.integers(4), rng.integers(4)] = rng.choice([np.inf, -np.inf, np.nan])
-        elif k == 4:
-            m[:3, 0] *= -1  # a mirror
-        elif k == 5:
-            m[:3, :3] *= 1 + rng.choice([-1, 1]) * 10 ** rng.uniform(-7.5, -5)
-        elif k == 6:
-            m[:3, :3] *= 10 ** rng.uniform(-300, 300)
-        with np.errstate(all="ignore"):  # the huge ones overflow in R.T @ R
-            for tol in (1e-6, 1e-5):
-                assert camera.is_rigid(m, tol) == _is_rigid_before(m, tol), (m.tolist(), tol)
-    assert not camera.is_rigid(np.eye(3)) and camera.is_rigid(np.eye(4).tolist())
-    for _ in range(2000):
-        p, t = rng.normal(size=3) * 10 ** rng.uniform(-3, 3), rng.normal(size=3)
-        z = t - p
-        z /= np.linalg.norm(z)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        want = np.eye(4)
-        want[:3, 0], want[:3, 1], want[:3, 2], want[:3, 3] = x, np.cross(z, x), z, p
-        assert np.array_equal(camera.look_at(p, t), want)

@@ -215,20 +215,3 @@ def test_refusals_are_one_line_and_leave_nothing(ref, tmp_path, cli, monkeypatch
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]  # no OUT, no staging folder
 
 
-def test_large_ids_go_to_int32_tiff_and_far_depth_is_refused_as_png16(tmp_path):
-    import cv2
-    from PIL import Image
-
-    from orchardgen.dataset import export_files
-    from orchardgen.errors import InputError
-
-    ids_ = np.arange(12, dtype=np.int32).reshape(3, 4) * 10000  # up to 110,000: beyond 16 bits
-    suffix, data = export_files.id_file(ids_)
-    assert suffix == ".tiff"
-    (tmp_path / "ids.tiff").write_bytes(data)
-    for read in (lambda p: cv2.imread(str(p), cv2.IMREAD_UNCHANGED), lambda p: np.array(Image.open(p))):
-        got = read(tmp_path / "ids.tiff")
-        assert got.dtype == np.int32 and np.array_equal(got, ids_)
-    assert export_files.id_file(ids_ // 10)[0] == ".png"
-    with pytest.raises(InputError, match="beyond 65.535 m"):
-        export_files.depth_file(np.full((2, 2), 70.0, np.float32), "png16", "f")

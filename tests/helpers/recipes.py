@@ -1,0 +1,60 @@
+"""Recipe copies for the build tests: the tiny dataset recipe and its scene recipe, copied (and edited)
+elsewhere, and the hashes of a recipe's plan."""
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from orchardgen.dataset import plan as plans
+from orchardgen.dataset import recipe as drecipes
+from tests.helpers import DATA, ROOT, TINY
+
+RECIPE = DATA / "tiny_dataset.toml"
+
+
+def _recipes(dest: Path, dataset_edit=None, scene_edit=None) -> Path:
+    """The tiny dataset recipe and its scene recipe copied to dest (the neighbour tree by absolute path),
+    optionally edited. Returns the dataset recipe's path."""
+    dest.mkdir(parents=True, exist_ok=True)
+    scene = (DATA / "small_scene.toml").read_text().replace('"../../trees/tiny_s0_000.json"', json.dumps(str(TINY)))
+    (dest / "small_scene.toml").write_text(scene_edit(scene) if scene_edit else scene)
+    text = RECIPE.read_text()
+    (dest / "tiny_dataset.toml").write_text(dataset_edit(text) if dataset_edit else text)
+    return dest / "tiny_dataset.toml"
+
+
+def _copy_recipe(dest: Path) -> Path:
+    """The tiny dataset recipe and its scene recipe in dest/a/b/, the neighbour tree where the scene
+    recipe expects it (../../trees/). Returns the dataset recipe's path."""
+    (dest / "a" / "b").mkdir(parents=True)
+    (dest / "trees").mkdir()
+    for name in ("tiny_dataset.toml", "small_scene.toml"):
+        shutil.copy(DATA / name, dest / "a" / "b" / name)
+    shutil.copy(TINY, dest / "trees" / TINY.name)
+    return dest / "a" / "b" / "tiny_dataset.toml"
+
+
+def _hashes(recipe_path) -> tuple[str, str, str]:
+    doc, trees = plans.resolve(drecipes.load(ROOT / recipe_path))
+    text = json.dumps(doc, indent=1) + "\n"
+    return (doc["sha256"], hashlib.sha256(text.encode()).hexdigest(),
+            hashlib.sha256(json.dumps(trees, sort_keys=True).encode()).hexdigest())
+
+
+def _neighbour_case(tmp_path, tree_index: int, rename: str | None = None, split=None):
+    """Recipes (in tmp_path/r) whose scene has, as its neighbour, the tiny tree of seed 5 number ``tree_index``
+    (renamed ``rename``), and whose dataset splits are ``split``."""
+    from orchardgen.trees import model
+    from orchardgen.trees.procedural import generate
+
+    tree = generate("tiny", 5, tree_index)
+    doc = json.loads(model.dumps(tree))
+    if rename:
+        doc["tree_id"] = rename
+    nb = tmp_path / "nb" / "neighbour.json"
+    nb.parent.mkdir(parents=True, exist_ok=True)
+    nb.write_text(json.dumps(doc))
+    split = split or '[split]\ntrain = ["tiny_s5_000", "tiny_s5_001"]\nval = ["tiny_s5_002"]\n'
+    return _recipes(tmp_path / "r", lambda s: s.split("[split]")[0] + split,
+                    lambda s: s.replace(json.dumps(str(TINY)), json.dumps(str(nb))))
