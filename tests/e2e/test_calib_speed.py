@@ -4,13 +4,14 @@ its pixels; frames where a line gives depths <= 0 are read again and scored from
 Here: the tests of it that run the CLI or other programs in processes; the rest is in tests/unit/test_calib_speed.py.
 """
 
+import math
 
 import numpy as np
 import pytest
 
+from orchardgen import frames, vocab
 from orchardgen.calib import fit as cfit
 from orchardgen.depth import pairs as dpairs
-from orchardgen import frames, vocab
 from tests.helpers.calib import _same, calib_dataset
 
 
@@ -57,3 +58,18 @@ def test_jobs_workers_serve_both_passes_and_stop_with_their_owner(data, cli, tmp
     assert len(made) == 2 and stopped == made  # the command's fit owned (and stopped) its own
 
 
+def test_workers_map_in_item_order_and_start_afresh_after_an_error():
+    """:class:`orchardgen.parallel.Workers`: results in the items' order whatever the weights say; an error is
+    the first item's in that order, and the next map starts fresh processes."""
+    from orchardgen import parallel
+
+    items = [3, -1, 5, -2, 7]
+    with parallel.Workers(2) as pool:
+        assert pool.map(abs, items, weights=items) == [abs(i) for i in items]
+        assert pool.map(abs, items, chunksize=2) == [abs(i) for i in items]
+        with pytest.raises(ValueError, match="math domain error"):
+            pool.map(math.sqrt, items, weights=[0, 0, 0, 0, 9])  # the last starts first; item 1 fails first
+        assert pool._pool is None
+        assert pool.map(abs, items) == [abs(i) for i in items]
+    assert pool._pool is None
+    assert parallel.Workers(1).map(abs, items) == [abs(i) for i in items]

@@ -18,9 +18,9 @@ import pytest
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
 from orchardgen.errors import InputError
+from tests.helpers import ROOT
 from tests.helpers.recipes import _hashes
 
-ROOT = Path(__file__).resolve().parents[1]
 
 #: recipe → (plan sha256, sha256 of plan.json's text, sha256 of the trees' canonical texts), made by the code
 #: before the planning speed-ups (commit d62a62f). The tiny recipe's were made again when the generator's

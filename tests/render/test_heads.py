@@ -1,8 +1,5 @@
 """The DA2 head registry: every built-in head resolves through one entry, and a new head is its own module
-(here: this file) registering itself, with no edit anywhere else; it builds, trains a step, saves and loads.
-
-Here: the tests of it that render with Blender (themselves or through a rendering fixture); the rest is in tests/unit/test_heads.py.
-"""
+(here: this file) registering itself, with no edit anywhere else; it builds, trains a step, saves and loads."""
 
 import json
 
@@ -10,6 +7,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from orchardgen.errors import InputError  # noqa: E402
+from orchardgen.train import heads  # noqa: E402
 from orchardgen.train.config import TrainConfig  # noqa: E402
 
 
@@ -29,6 +28,43 @@ class ToyDepth(torch.nn.Module):
     def forward(self, pixel_values, **_):
         d = self.da2(pixel_values=pixel_values).predicted_depth
         return type("Out", (), {"predicted_depth": torch.nn.functional.softplus(d * self.scale + self.shift)})()
+
+
+def _load_toy(directory, info):
+    from safetensors.torch import load_file
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
+
+    m = ToyDepth(DepthAnythingForDepthEstimation(DepthAnythingConfig.from_pretrained(str(directory))))
+    m.load_state_dict(load_file(str(directory / "model.safetensors")))
+    return m
+
+
+TOY = heads.register(heads.Head("toy", make=heads.wrapping("toy", lambda m, cfg: ToyDepth(m), lambda m: {}),
+                                save=heads.save_config_and_weights, load=_load_toy,
+                                info=lambda m: {"toy_scale": float(m.scale.detach())}, config_names=("toy",)))
+
+
+def test_every_built_in_head_resolves_through_the_registry():
+    assert heads.for_config(TrainConfig()).name == "dpt"
+    assert heads.for_config(TrainConfig(head="lite_fpn")).name == "lite_fpn"
+    assert heads.for_config(TrainConfig(head="bins")).name == "bins"
+    assert heads.for_config(TrainConfig(head="scaleformer", adapter="daa")).name == "daa"
+    assert heads.for_config(TrainConfig(head="dpt", adapter="daa")).name == "daa"
+    assert heads.for_info({}).name == "dpt" and heads.for_info({"head": "scaleformer", "adapter": "daa"}).name == "daa"
+    assert {"dpt", "lite_fpn", "bins", "scaleformer", "toy"} <= set(heads.names())
+    with pytest.raises(InputError, match="no head 'nope'"):
+        heads.get("nope")
+
+
+def test_a_registered_head_is_a_valid_config_choice(tmp_path):
+    from orchardgen.train import config as configs
+
+    p = tmp_path / "t.toml"
+    p.write_text('schema = "orchardgen.train/1"\n[model]\nhead = "toy"\n')
+    assert configs.load(p).head == "toy"
+    p.write_text('schema = "orchardgen.train/1"\n[model]\nhead = "nope"\n')
+    with pytest.raises(InputError, match="model.head"):
+        configs.load(p)
 
 
 @pytest.mark.blender

@@ -1,7 +1,6 @@
 """calibrate fit decodes every frame once (issue 20): scores from each frame's moments equal the scores from
 its pixels; frames where a line gives depths <= 0 are read again and scored from their pixels."""
 
-import math
 
 import cv2
 import numpy as np
@@ -150,18 +149,3 @@ def test_sweep_frame_statistics_equal_each_configuration_computed_alone(data, ho
             np.testing.assert_allclose(stats[ei, :, si], sw._stats(x[:, ok], y[ok]), rtol=1e-10, atol=1e-9)
 
 
-def test_workers_map_in_item_order_and_start_afresh_after_an_error():
-    """:class:`orchardgen.parallel.Workers`: results in the items' order whatever the weights say; an error is
-    the first item's in that order, and the next map starts fresh processes."""
-    from orchardgen import parallel
-
-    items = [3, -1, 5, -2, 7]
-    with parallel.Workers(2) as pool:
-        assert pool.map(abs, items, weights=items) == [abs(i) for i in items]
-        assert pool.map(abs, items, chunksize=2) == [abs(i) for i in items]
-        with pytest.raises(ValueError, match="math domain error"):
-            pool.map(math.sqrt, items, weights=[0, 0, 0, 0, 9])  # the last starts first; item 1 fails first
-        assert pool._pool is None
-        assert pool.map(abs, items) == [abs(i) for i in items]
-    assert pool._pool is None
-    assert parallel.Workers(1).map(abs, items) == [abs(i) for i in items]

@@ -9,14 +9,12 @@ Here: the tests of it that start no process and render nothing; the rest is in t
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.helpers.recipes import _hashes
 
-ROOT = Path(__file__).resolve().parents[1]
 
 #: recipe → (plan sha256, sha256 of plan.json's text, sha256 of the trees' canonical texts), made by the code
 #: before the planning speed-ups (commit d62a62f). The tiny recipe's were made again when the generator's

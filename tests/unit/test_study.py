@@ -4,13 +4,12 @@ and a SIGKILLed study that reruns without redoing its verified steps.
 Here: the tests of it that start no process and render nothing; the rest is in tests/e2e/test_study.py.
 """
 
-from pathlib import Path
 
 import pytest
 
 from orchardgen.errors import InputError
+from tests.helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_recipe_errors(tmp_path):

@@ -14,7 +14,9 @@ FOLDERS = ("unit", "render", "e2e")
 # what starts a process or Blender, by the name a source uses for it
 PROCESS_MODULES = {"bpy", "subprocess", "multiprocessing", "tests.helpers.render", "tests.helpers.slurm",
                    "orchardgen.scene.run", "tools.slurm_local"}
-PROCESS_NAMES = {"run_process", "render_jobs", "run_job", "build_local", "Popen", "ProcessPoolExecutor", "slurm_local"}
+# (orchardgen.parallel.Workers starts spawned processes: the audit hooks of a traced run do not see those)
+PROCESS_NAMES = {"run_process", "render_jobs", "run_job", "build_local", "Popen", "ProcessPoolExecutor", "Workers",
+                 "slurm_local"}
 OS_CALLS = {"system", "popen", "fork", "forkpty", "posix_spawn", "posix_spawnp", "execv", "execve", "execvp",
             "execvpe", "spawnv", "spawnvp"}
 
