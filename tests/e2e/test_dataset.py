@@ -126,6 +126,7 @@ def _kill_when(out, predicate, timeout=120):
         proc.wait()
 
 
+@pytest.mark.slow
 def test_sigkill_mid_task_then_rerun_completes_identically(ref, tmp_path):
     out = tmp_path / "data"
     # Kill once a shard is done and the next task has rendered a frame but not finished.
@@ -148,6 +149,7 @@ def test_sigkill_mid_task_then_rerun_completes_identically(ref, tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_three_array_tasks_make_the_same_dataset(ref, tmp_path):
     out = tmp_path / "data"
     for i in range(3):
@@ -246,6 +248,7 @@ def test_export_and_preview(ref, tmp_path):
     assert page.count("<img") == 25 and len(list((tmp_path / "pv").glob("*.png"))) == 25
 
 
+@pytest.mark.slow
 def test_submit_local_executor_and_sbatch(ref, tmp_path):
     out = tmp_path / "data"
     res = run_process("dataset", "submit", RECIPE, "--out", out, "--executor", "local", "--array-size", "2", "--wait")

@@ -48,6 +48,7 @@ fractions = {{train = 0.5, val = 0.5}}
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_train_predict_eval_on_rendered_fisheye_frames(fisheye_data, tmp_path):
     text = CONFIG.read_text()

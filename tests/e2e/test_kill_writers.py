@@ -118,6 +118,7 @@ def test_kill_of_dataset_build_at_the_shard_write(ref, tmp_path):
     assert run_process("dataset", "validate", out).returncode == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cmd", [["dataset", "sensors", "{d}", "--sensor", "azure_kinect_nfov", "--name", "s"],
                                  ["predictions", "from-sensor", "{d}", "--sensor", "azure_kinect_nfov", "--name", "s"]],
                          ids=["dataset-sensors", "from-sensor"])

@@ -30,6 +30,7 @@ SMALL = {"hidden": 128, "layers": 12, "heads": 2, "features": 32, "out": [16, 32
 # --- tests ------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_predict_and_train_options_on_a_dataset(ref, tmp_path):
     from tests.helpers import run_process

@@ -130,6 +130,7 @@ def test_status_and_finalize_unchanged_on_the_session_dataset(ref, tmp_path):
     assert build.status(data)["missing"] == [plan["tasks"][2]["task_id"]]
 
 
+@pytest.mark.slow
 @pytest.mark.blender  # the template rows come from the session's reference dataset
 def test_status_and_finalize_over_500_fabricated_tasks(ref, tmp_path, monkeypatch):
     """500 tasks (125 tiny trees x 2 barks x 2 one-frame sets), each finished with a real shard and sidecar

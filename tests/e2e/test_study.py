@@ -88,6 +88,7 @@ def _mean_std(v):
     return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
 
 
+@pytest.mark.slow
 def test_micro_study_tables_match_runs(ref, tmp_path, cli):
     recipe = _recipe(tmp_path, ref, MICRO)
     out = tmp_path / "study"
@@ -201,6 +202,7 @@ def _tables(out: Path) -> dict:
     return got
 
 
+@pytest.mark.slow
 def test_sigkill_rerun_skips_verified_steps(ref, tmp_path, cli):
     recipe = _recipe(tmp_path, ref, CHEAP, name="cheap")
     whole = tmp_path / "whole"
@@ -234,6 +236,7 @@ def test_sigkill_rerun_skips_verified_steps(ref, tmp_path, cli):
     assert left == [], left  # the killed step's temp files, staging folders and checkpoints were cleaned
 
 
+@pytest.mark.slow
 def test_slurm_executor_runs_each_step_as_a_job(ref, tmp_path, cli):
     """--executor slurm's path (runner.submit): one submitit job per unverified step, each planning again and
     running its step's job; a debug executor runs them here, in order. Then a rerun verifies everything."""

@@ -27,6 +27,7 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_bins_run_on_the_rendered_dataset_loss_falls_and_predict_loads(ref, tmp_path):
     text = (ROOT / "configs" / "train_bins.toml").read_text()

@@ -67,6 +67,7 @@ def _input_set(ref, name="refine_in2"):
     return name
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_refine_learns_then_predict_and_eval(ref, tmp_path):
     import json
@@ -92,6 +93,7 @@ def test_refine_learns_then_predict_and_eval(ref, tmp_path):
     shutil.rmtree(ref / "predictions" / "refined")
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_sweep_writes_the_ablation_table(ref, tmp_path):
     from tests.helpers import run_process

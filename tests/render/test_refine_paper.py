@@ -112,6 +112,7 @@ def test_paper_dino_run_says_not_pretrained_and_counts_frozen(ref, inputs, tmp_p
     assert json.loads((tmp_path / "d" / "run_config.json").read_text())["record"]["parameters"]["frozen"] == frozen
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_sweep_forwards_its_options_to_every_run(ref, inputs, tmp_path):
     from tests.helpers import calibration_json, run_process

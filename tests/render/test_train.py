@@ -63,6 +63,7 @@ def test_loader_keeps_depth_unmixed_and_splits_ranks(ref):
         bad.unlink()
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_few_steps_lower_the_loss(ref, tmp_path):
     from orchardgen.train.data import ShardFrames
@@ -95,6 +96,7 @@ def test_few_steps_lower_the_loss(ref, tmp_path):
     assert loss_of(model) < 0.7 * before
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_resume_2_plus_2_equals_4(ref, tmp_path):
     from safetensors.torch import load_file
@@ -115,6 +117,7 @@ def test_resume_2_plus_2_equals_4(ref, tmp_path):
     assert sa["step"] == sb["step"] == 4 and sa["stage"]["scheduler"] == sb["stage"]["scheduler"]
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_end_to_end_train_predict_eval_and_offline_load(ref, tmp_path):
     run = tmp_path / "run"
@@ -172,6 +175,7 @@ def test_lite_fpn_run_saves_and_loads(ref, tmp_path):
     assert out.shape == (1, 120, 160) and np.all(np.isfinite(out))
 
 
+@pytest.mark.slow
 @pytest.mark.blender
 def test_optimizer_schedule_and_iterations_reach_the_loop(ref, tmp_path):
     """[optim] optimizer / schedule and [train] iterations (paper 002's recipe) are what the DA2 loop runs: Adam,

@@ -147,6 +147,7 @@ class _FixedDisparity(torch.nn.Module):
         return self.value
 
 
+@pytest.mark.slow
 def test_scale_head_alone_recovers_the_disparity_scale():
     from orchardgen.train import losses
 
