@@ -168,7 +168,6 @@ SIZES = [(518, 518), (280, 518), (364, 504), (266, 266)]
 # --- tests ------------------------------------------------------------------------------------------------------
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_vits_metric_checkpoint_reproduces_the_official_model_at_every_size(vits_pth):
     from orchardgen.train.official import load_pth
 
