@@ -12,10 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
-from tests.helpers.da2 import _save, official_state  # noqa: E402
-
-
-SMALL = {"hidden": 128, "layers": 12, "heads": 2, "features": 32, "out": [16, 32, 64, 128]}
+from tests.helpers.da2 import SMALL, _save, official_state  # noqa: E402
 
 
 # --- an official-layout state dict ------------------------------------------------------------------------

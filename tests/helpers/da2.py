@@ -4,6 +4,9 @@ import math
 
 import torch
 
+# a small DA2 shape (the official layout, few channels)
+SMALL = {"hidden": 128, "layers": 12, "heads": 2, "features": 32, "out": [16, 32, 64, 128]}
+
 
 def official_state(arch: dict, seed: int = 0) -> dict:
     """Random tensors under the official module names (DINOv2 ``pretrained.*`` with img_size 518, patch 14,

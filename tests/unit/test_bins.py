@@ -14,14 +14,6 @@ from orchardgen.train import bins, losses  # noqa: E402
 from tests.helpers import DATA, ROOT  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _tiny_bins(hidden=16, seed=0, **kw):
     from transformers import DepthAnythingForDepthEstimation
 

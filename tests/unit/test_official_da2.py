@@ -24,10 +24,9 @@ pytest.importorskip("transformers")
 import torch.nn.functional as F  # noqa: E402
 
 from orchardgen.errors import InputError  # noqa: E402
-from tests.helpers.da2 import _save, official_state  # noqa: E402
+from tests.helpers.da2 import SMALL, _save, official_state  # noqa: E402
 
 VITS = {"hidden": 384, "layers": 12, "heads": 6, "features": 64, "out": [48, 96, 192, 384]}
-SMALL = {"hidden": 128, "layers": 12, "heads": 2, "features": 32, "out": [16, 32, 64, 128]}
 LAYER_IDX = {12: [2, 5, 8, 11], 24: [4, 11, 17, 23]}  # the official intermediate_layer_idx (vits/vitb, vitl)
 
 

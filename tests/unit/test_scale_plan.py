@@ -13,24 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.helpers.recipes import _hashes
-
-
-#: recipe → (plan sha256, sha256 of plan.json's text, sha256 of the trees' canonical texts), made by the code
-#: before the planning speed-ups (commit d62a62f). The tiny recipe's were made again when the generator's
-#: lengths stopped going through the BLAS dot product (tests/unit/test_procedural.py): the old values were those of
-#: a machine whose BLAS fuses multiply-adds (plan 4d0a48c8…); these are every machine's.
-EXPECTED = {
-    "datasets/default.toml": ("aae5c2e28887de9402fb1400cb58c96eb321ee5dc47cae16105117e539da3209",
-                              "7fca7e33e3eb05dc9d1e6d5b951e4f45526d1eff7e0b0d8995d3da6c183d0ab1",
-                              "42ad815d84371e41d5bc62420daf9fc61c17e013f4dc4d408ef698bb48d7ff6e"),
-    "datasets/fisheye.toml": ("937ff139cd260874ea5bd5115b9ef268ce0f588559a908a6577c4c4529d7b904",
-                              "22860538b423a084c6aeb4b0616a6c9bb75a3b88b49a7da2eb66b900b05e93e8",
-                              "42ad815d84371e41d5bc62420daf9fc61c17e013f4dc4d408ef698bb48d7ff6e"),
-    "tests/data/tiny_dataset.toml": ("a5e8987d45db009a8e1b0d9b71674ae48fb15dc9532f3e03cea5589004cb9171",
-                                     "5c3142fdf74257bab552be4fb6cea6e3e3bf62a4149bb287127370c0022c0357",
-                                     "1eb314e85571931efd4d930c6b7b2b4166637b28c08bd517eb71466c0ac2289a"),
-}
+from tests.helpers.recipes import EXPECTED, _hashes
 
 
 @pytest.mark.parametrize("recipe_path", sorted(EXPECTED))

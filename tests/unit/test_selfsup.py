@@ -170,15 +170,6 @@ def test_pose_errors():
 # ---------------------------------------------------------------------- rendered sequences
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread is many times faster than several on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_configuration_file_and_one_line_errors(tmp_path):
     from orchardgen.errors import InputError
     from orchardgen.selfsup import config
