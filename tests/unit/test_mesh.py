@@ -19,9 +19,10 @@ def test_every_cylinder_closed_and_volume_within_1_percent():
         # Closed: every directed edge of a cylinder's faces is matched by its reverse exactly once.
         f = m.faces
         edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        fwd = {tuple(e) for e in edges.tolist()}
-        assert len(fwd) == len(edges)  # no directed edge twice (consistent winding)
-        assert all((b, a) in fwd for a, b in fwd)
+        n = int(f.max()) + 1
+        fwd = edges[:, 0].astype(np.int64) * n + edges[:, 1]  # one integer per directed edge
+        assert len(np.unique(fwd)) == len(edges)  # no directed edge twice (consistent winding)
+        assert np.isin(edges[:, 1].astype(np.int64) * n + edges[:, 0], fwd).all()
         vol = _signed_volumes(m, len(tree))[rows]
         exact = meshing.frustum_volume(tree.lengths[rows], tree.radius_start[rows], tree.radius_end[rows])
         rel = vol / exact - 1
