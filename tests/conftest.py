@@ -18,8 +18,8 @@ RENDERING = {"ref", "seq", "inputs", "slurm_ref", "long_ref"}
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        parts = item.path.relative_to(config.rootpath / "tests").parts
-        kind = parts[0] if parts[0] in FOLDERS else None
+        parts = item.path.relative_to(config.rootpath).parts if item.path.is_relative_to(config.rootpath) else ()
+        kind = parts[1] if len(parts) > 2 and parts[0] == "tests" and parts[1] in FOLDERS else None
         if kind:
             item.add_marker(kind)
         if kind == "render" or RENDERING & set(item.fixturenames):

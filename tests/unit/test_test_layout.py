@@ -166,3 +166,13 @@ def test_the_process_check_sees_processes_and_rendering_fixtures():
            {"run_process"}
     assert _starts_processes(ast.parse("import os\nos.fork()")) == {"os.fork"}
     assert _starts_processes(ast.parse("import numpy as np, platform\nnp.zeros(3)\nplatform.system()")) == set()
+
+
+def test_the_blender_marker_hook_knows_every_fixture_that_renders():
+    """tests/conftest.py marks `blender` every test that takes one of RENDERING: the fixtures of all conftest.py
+    files that start a process, but for the SLURM cluster itself (its daemons are no render)."""
+    conftest = _parse(TESTS / "conftest.py")
+    listed = next(ast.literal_eval(n.value) for n in conftest.body if isinstance(n, ast.Assign)
+                  and any(isinstance(t, ast.Name) and t.id == "RENDERING" for t in n.targets))
+    found = rendering_fixtures([_parse(p) for p in TESTS.rglob("conftest.py")])
+    assert found - {"slurm_cluster"} == listed
