@@ -2,7 +2,7 @@
 the click tree itself.
 
     python tools/cli_doc.py            # rewrite docs/cli.md
-    python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/test_docs.py)
+    python tools/cli_doc.py --check    # exit 1 if docs/cli.md is not what the CLI says (tests/unit/test_docs.py)
 """
 
 from __future__ import annotations
