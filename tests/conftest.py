@@ -26,21 +26,28 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker("blender")
 
 
+@pytest.fixture(autouse=True)
+def _orchardgen_logger_as_it_was():
+    """The CLI (in-process: the ``cli`` fixture, a study, a command's main) sets up the "orchardgen" logger for a
+    terminal and turns its propagation off; every test gets it back as it was, so caplog sees later records."""
+    log = logging.getLogger("orchardgen")
+    saved = (log.propagate, log.level, list(log.handlers))
+    yield
+    log.propagate, log.handlers[:] = saved[0], saved[2]
+    log.setLevel(saved[1])
+
+
 @pytest.fixture
 def cli():
     """Run the CLI in-process; returns the click Result (stdout and stderr kept apart)."""
     from orchardgen.cli import cli as group
 
     runner = CliRunner()
-    log = logging.getLogger("orchardgen")
-    saved = (log.propagate, log.level, list(log.handlers))
 
     def run(*args):
         return runner.invoke(group, [str(a) for a in args], catch_exceptions=False, prog_name="orchardgen")
 
-    yield run
-    # The CLI sets up the "orchardgen" logger for a terminal; give later tests (caplog) the logger back.
-    log.propagate, log.level, log.handlers[:] = saved[0], saved[1], saved[2]
+    return run
 
 
 @pytest.fixture(scope="session")

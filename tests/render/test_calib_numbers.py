@@ -8,7 +8,6 @@ process); the rest is in tests/unit/test_calib_numbers.py.
 """
 
 import json
-import logging
 import math
 import shutil
 
@@ -23,16 +22,6 @@ from tests.helpers.render import render_jobs
 
 ALPHA, BETA = 1.5, 0.1
 FLOOR = 1e-3
-
-
-@pytest.fixture(autouse=True)
-def _logging_as_it_was():
-    """The in-process CLI turns off propagation of the orchardgen logger: give it back (caplog in other files)."""
-    lg = logging.getLogger("orchardgen")
-    propagate, level, handlers = lg.propagate, lg.level, list(lg.handlers)
-    yield
-    lg.propagate, lg.handlers[:] = propagate, handlers
-    lg.setLevel(level)
 
 
 def _scored(f, mask="trunk"):

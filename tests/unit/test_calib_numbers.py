@@ -4,7 +4,6 @@ checked; eval of two sets on the frames they share. Rendered data (the session's
 numbers matter, synthetic shards (tests/unit/test_columns.py) for the checks."""
 
 import json
-import logging
 import math
 import shutil
 
@@ -19,16 +18,6 @@ from orchardgen.errors import InputError
 from tests.helpers.shards import make_dataset
 
 ALPHA, BETA = 1.5, 0.1
-
-
-@pytest.fixture(autouse=True)
-def _logging_as_it_was():
-    """The in-process CLI turns off propagation of the orchardgen logger: give it back (caplog in other files)."""
-    lg = logging.getLogger("orchardgen")
-    propagate, level, handlers = lg.propagate, lg.level, list(lg.handlers)
-    yield
-    lg.propagate, lg.handlers[:] = propagate, handlers
-    lg.setLevel(level)
 
 
 def _one_line_error(res, *needles):
