@@ -260,9 +260,9 @@ def test_train_config_split_keys():
     from orchardgen.train.data import frame_options
 
     assert frame_options(c) == {"views": "all", "view_seed": 0, "materials": None, "all_mask": False,
-                                "split_seed": 3, "split_trees": 10, "val_fraction": 0.2}
-    assert frame_options(replace(cfg, target="all", materials=["bark_brown_02"])) == {
-        "views": "all", "view_seed": 0, "materials": ["bark_brown_02"], "all_mask": True}
+                                "rig_views": None, "split_seed": 3, "split_trees": 10, "val_fraction": 0.2}
+    assert frame_options(replace(cfg, target="all", materials=["bark_brown_02"], rig_views=["l", "r"])) == {
+        "views": "all", "view_seed": 0, "materials": ["bark_brown_02"], "all_mask": True, "rig_views": ["l", "r"]}
     for args, fragment in (((None, 10, None), "--split-trees: only with --split-seed"),
                            ((1, None, 1.0), "--val-fraction: must be < 1"), ((-1, None, None), "--split-seed")):
         with pytest.raises(InputError, match=fragment):
@@ -283,7 +283,8 @@ def test_paper_recipes_plan_with_a_tree_folder(tmp_path):
     info = plan["scene_info"]
     assert info["tree_kinds"] == ["trunk", "branch", "spur"]
     assert info["camera_sets"]["cam"]["positions"] == [p for _h in range(6) for p in range(10)]
-    assert info["camera_sets"]["box_ref"] == {"positions": [0] * 6, "views": [3] * 6}
+    assert info["camera_sets"]["box_ref"] == {"positions": [0] * 6, "views": [3] * 6,
+                                              "view_names": [["c", "l", "r"]] * 6}
     spur = tomllib.loads((ROOT / "datasets" / "paper_spur.toml").read_text())
     assert spur["resolution"] == [1920, 1080] and spur["trees"]["generate"][0]["count"] == 100
     res = run_process("dataset", "plan", ROOT / "datasets" / "paper_trunk.toml", "--trees", tmp_path / "nowhere",
@@ -475,7 +476,8 @@ def test_selecting_positions_views_and_seeded_splits(tmp_path):
     assert res.returncode == 0, res.stderr
     ds = dataset.open(data)
     assert ds.manifest["tree_kinds"] == ["trunk"]
-    assert ds.manifest["camera_sets"]["oblique"] == {"positions": [0, 1, 2] * 2, "views": [3] * 6}
+    assert ds.manifest["camera_sets"]["oblique"] == {"positions": [0, 1, 2] * 2, "views": [3] * 6,
+                                                     "view_names": [["c", "l", "r"]] * 6}
     for f in ds.frames(columns=["labels"]):
         assert not np.isin(f["labels"], [2, 3]).any()
     # cam[0:2]-style ranges: exactly the shots of those positions, every height and view
@@ -498,6 +500,16 @@ def test_selecting_positions_views_and_seeded_splits(tmp_path):
     assert [x["rows"] for x in e] == [6, 6, 6]
     others = {tuple(ds.frame_ids(camera_set="oblique", views="one-per-rig", view_seed=s)) for s in range(6)}
     assert len(others) > 1
+    # named rig views (the paper's l and r, no centre): counted from the manifest as the files read them
+    lr = ds.select(camera_set="oblique", view=["l", "r"])
+    assert [x["rows"] for x in lr] == [12, 12, 12]
+    kept = [f for x in lr for f in ds.rows(x, columns=["frame_id", "view"], decode=False)]
+    assert len(kept) == 36 and {f["view"] for f in kept} == {"l", "r"}
+    for s_ in range(6):
+        picks = ds.select(camera_set="oblique", views="one-per-rig", view_seed=s_, view=["l", "r"])
+        got_views = [f["view"] for x in picks for f in ds.rows(x, columns=["view"], decode=False)]
+        assert [x["rows"] for x in picks] == [6, 6, 6] and len(got_views) == 18 and "c" not in got_views
+    assert ds.select(camera_set="oblique", view="c")[0]["rows"] == 6
     # seeded re-splits of the dataset's trees
     for seed in (0, 1, 2, 3, 4):
         a = select.resolve_splits(ds, split_seed=seed, split_trees=3, val_fraction=0.34, camera_set="oblique[0:1]")

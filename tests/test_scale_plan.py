@@ -42,6 +42,10 @@ EXPECTED = {
 
 def _hashes(recipe_path) -> tuple[str, str, str]:
     doc, trees = plans.resolve(drecipes.load(ROOT / recipe_path))
+    # scene_info's view names per shot came later (the study's view selections, issue 30): the rest of the
+    # text is the text of before; the names agree with the view counts recorded before them
+    for info in doc["scene_info"]["camera_sets"].values():
+        assert [len(n) for n in info.pop("view_names")] == info["views"]
     text = json.dumps(doc, indent=1) + "\n"
     return (doc["sha256"], hashlib.sha256(text.encode()).hexdigest(),
             hashlib.sha256(json.dumps(trees, sort_keys=True).encode()).hexdigest())

@@ -37,8 +37,10 @@ def refused(path, out, needle, **kw):
 
 
 @pytest.mark.parametrize("edit, needle", [
-    (('box_depth = "gt"', 'box_depth = "gt"\ncamera_sets = ["nope"]'),
-     "anchor.camera_sets: 'nope' is not a camera set of dataset TRUNK (it has: arc, box, stereo)"),
+    (('box_depth = "gt"', 'box_depth = "gt"\n[anchor.select]\ncamera_sets = ["nope"]'),
+     "anchor.select.camera_sets: 'nope' is not a camera set of dataset TRUNK (it has: arc, box, stereo)"),
+    (('box_depth = "gt"', 'box_depth = "gt"\n[anchor.select]\nmaterials = ["oak"]'),
+     "anchor.select.materials: 'oak' is not a material of dataset TRUNK (it has: bark_brown)"),
     (('camera_sets = ["arc", "stereo"]', 'camera_sets = ["arcs", "stereo"]'),
      "finetune.compositions.cam_only.camera_sets: 'arcs' is not a camera set"),
     (('predictor = "test-relative"', 'predictor = "nope"'), "models.rel.predictor: 'nope' is not a predictor"),

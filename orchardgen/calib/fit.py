@@ -21,7 +21,7 @@ import numpy as np
 
 from orchardgen import __version__
 from orchardgen.calib import data as cdata
-from orchardgen.dataset.select import entries_for, rows_of, seeded, split_entries
+from orchardgen.dataset.select import entries_for, rows_of, seeded, selects, split_entries
 from orchardgen.depth import by_part, join, provenance
 from orchardgen.depth import pairs as dpairs
 from orchardgen.depth.metrics import FLOOR_M, RMSE, check_floor
@@ -298,7 +298,7 @@ def _fit(data_dir, pred_name: str, spec: FitSpec, pool: Workers, val_split: str,
         raise InputError(f"--space: must be depth or inverse, got {spec.space!r}")
     check_floor(spec.floor)
     by_split, draw = split_entries(data_dir, (spec.train_split, val_split), split_draw)
-    if seeded(split_draw):  # the drawn trees only, in manifest order
+    if seeded(split_draw) or selects(split_draw):  # the drawn trees and selected frames only, in manifest order
         order = {e["task_id"]: i for i, e in enumerate(entries_for(data_dir))}
         entries = sorted((e for es in by_split.values() for e in es), key=lambda e: order[e["task_id"]])
     else:

@@ -50,9 +50,12 @@ def study_cmd(recipe, out, dry_run, executor, weights, seeds, fresh_processes, w
     from orchardgen.study.checks import check_inputs
 
     rec = recipes.load(recipe, weights=weights, seeds=_seeds(seeds))
-    check_inputs(rec, out, recipe)  # every path, predictor and camera set, before anything is written
+    check_inputs(rec, out, recipe, planned=dry_run)  # every path, predictor and camera set, before any write
     steps = plan(rec, out)
     if dry_run:
+        from orchardgen.study import counts
+
+        click.echo(counts.text(counts.rows(rec, steps, out)))
         total = 0.0
         for s in steps:
             ok = runner.verified(out, s)

@@ -174,14 +174,15 @@ def resolve(recipe: drecipes.DatasetRecipe) -> tuple[dict, dict[str, str]]:
     for tid in sorted(trees):
         by_split.setdefault(split[tid], []).append(tid)
     # What the readers select by (derived from the scene, so not part of the plan's identity): the tree
-    # kinds rendered and, per camera set, each shot's camera position and number of views.
+    # kinds rendered and, per camera set, each shot's camera position, number of views and view names.
     info = {"tree_kinds": list(scene.tree.kinds), "camera_sets": {}}
     for cs in recipe.camera_sets:
-        shots: dict[int, list[int]] = {}
+        shots: dict[int, list] = {}
         for v in expand(sets[cs], 0, lenses[cs]):
-            shots.setdefault(v.shot, [v.position, 0])[1] += 1
+            shots.setdefault(v.shot, [v.position, []])[1].append(str(v.view))
         info["camera_sets"][cs] = {"positions": [shots[k][0] for k in sorted(shots)],
-                                   "views": [shots[k][1] for k in sorted(shots)]}
+                                   "views": [len(shots[k][1]) for k in sorted(shots)],
+                                   "view_names": [shots[k][1] for k in sorted(shots)]}
     doc = {
         "schema": PLAN_SCHEMA,
         "name": recipe.name,

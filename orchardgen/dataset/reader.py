@@ -54,9 +54,9 @@ SPLIT_ALIASES = {"validation": "val", "val": "validation"}
 PARQUET_ERRORS = (OSError, pa.ArrowException)
 
 class Dataset:
-    def __init__(self, data_dir):
+    def __init__(self, data_dir, manifest: dict | None = None):
         self.root = Path(data_dir)
-        self.manifest = manifests.load(self.root)
+        self.manifest = manifests.load(self.root) if manifest is None else manifest
         self.shards = self.manifest["shards"]
         self._index: dict[str, tuple[str, int]] | None = None
         self._verified: set[str] = set()  # shards whose whole file was checked (validate.verify_file)
@@ -99,16 +99,18 @@ class Dataset:
         return iter(self.where())
 
     def select(self, split=None, tree=None, camera_set=None, material=None, views: str = "all",
-               view_seed: int = 0) -> list[dict]:
+               view_seed: int = 0, view=None) -> list[dict]:
         """Manifest entries of the shards that match (None matches everything; lists allowed). ``camera_set``
         names may carry position ranges (``cam[0:4]``); ``views = "one-per-rig"`` keeps one view per rig,
-        seeded by ``view_seed`` (:mod:`orchardgen.dataset.select`). Such an entry is a copy holding what it
-        keeps (``shots``, ``views``, ``view_seed``) and the number of rows it keeps (``rows``)."""
+        seeded by ``view_seed``, among the views named by ``view`` (a name or a list: ``["l", "r"]``; None: all)
+        (:mod:`orchardgen.dataset.select`). Such an entry is a copy holding what it keeps (``shots``, ``views``,
+        ``view_seed``, ``view_names``) and the number of rows it keeps (``rows``)."""
         from orchardgen.dataset import select as sel
 
         if views not in sel.VIEW_MODES:
             raise InputError(f"views: must be one of {', '.join(sel.VIEW_MODES)}, got {views!r}")
         selectors = sel.parse_camera_sets(camera_set)
+        named = None if view is None else sorted({view} if isinstance(view, str) else set(view)) or None
         names = None if selectors is None else [s.name for s in selectors]
         split = self.split_name(split)
 
@@ -122,10 +124,10 @@ class Dataset:
                     and ok(s["material"], material)):
                 continue
             shots = None if selectors is None else sel.shots_for(s["camera_set"], selectors, infos.get(s["camera_set"]))
-            if shots is None and views == "all":
+            if shots is None and views == "all" and named is None:
                 out.append(s)
                 continue
-            e = {**s, "shots": shots, "views": views, "view_seed": int(view_seed)}
+            e = {**s, "shots": shots, "views": views, "view_seed": int(view_seed), "view_names": named}
             kept = sel.rows_kept(e, infos.get(s["camera_set"]))
             e["rows"] = kept if kept is not None else int(np.count_nonzero(self._mask(e)))
             out.append(e)
@@ -135,7 +137,7 @@ class Dataset:
         """The rows of a shard that a selected entry keeps (None: all)."""
         from orchardgen.dataset import select as sel
 
-        if entry.get("shots") is None and entry.get("views", "all") == "all":
+        if entry.get("shots") is None and entry.get("views", "all") == "all" and not entry.get("view_names"):
             return None
         t = self._table(entry, ["shot", "view"])
         return sel.row_mask(entry, np.asarray(t.column("shot").to_pylist(), np.int64),
@@ -410,6 +412,18 @@ def convert_depth(f: dict, kind: str):
     if not isinstance(lens, fisheye.FisheyeLens):
         raise InputError(f"frame {f.get('frame_id')}: range depth of a {f.get('camera_model')} camera")
     return fisheye.range_to_planar(lens, f["depth"])
+
+
+def planned(plan: dict, data_dir=".") -> Dataset:
+    """A dataset as planned (a ``plan.json`` document, not built): its shards are the plan's tasks with the
+    frames planned as rows, so :meth:`Dataset.select` counts what a selection keeps before anything is
+    rendered; reading a frame needs the built dataset."""
+    info = plan.get("scene_info") or {}
+    shards = [{"task_id": t["task_id"], "tree_id": t["tree_id"], "split": t["split"], "material": t["material"],
+               "camera_set": t["camera_set"], "rows": int(t["frames"])} for t in plan["tasks"]]
+    return Dataset(data_dir, {"splits": plan["splits"], "camera_sets": info.get("camera_sets"),
+                              "tree_kinds": info.get("tree_kinds"), "shards": shards,
+                              "totals": {"frames": sum(e["rows"] for e in shards)}})
 
 
 def open_dataset(data_dir) -> Dataset:

@@ -21,7 +21,8 @@ from the training trees; one render then serves every seed. Without a seed the m
 
 **Views.** ``views = "one-per-rig"``: of each rig (a shot: the views ``c``, ``l``, ``r`` of a stereo rig, or
 a multiview pair) one view, chosen at random, seeded per (tree, camera set, shot) as the seed trained; the
-same view for every material. ``"all"`` (the default): every view.
+same view for every material. ``"all"`` (the default): every view. ``view`` (names such as ``["l", "r"]``)
+keeps only those members of each rig, before ``one-per-rig`` draws among them (the paper: l or r, no centre).
 """
 
 from __future__ import annotations
@@ -136,6 +137,9 @@ def row_mask(entry: dict, shots: np.ndarray, views: np.ndarray) -> np.ndarray | 
     keep = None
     if entry.get("shots") is not None:
         keep = np.isin(shots, np.asarray(entry["shots"], dtype=np.int64))
+    if entry.get("view_names"):
+        named = np.isin(views.astype(str), list(entry["view_names"]))
+        keep = named if keep is None else keep & named
     if entry.get("views", "all") == "one-per-rig":
         keep = np.ones(len(shots), bool) if keep is None else keep
         chosen = np.zeros(len(shots), bool)
@@ -153,15 +157,27 @@ def row_mask(entry: dict, shots: np.ndarray, views: np.ndarray) -> np.ndarray | 
 def rows_kept(entry: dict, info: dict | None) -> int | None:
     """How many rows an entry keeps, from the dataset's camera-set record (None: unknown without reading)."""
     one = entry.get("views", "all") == "one-per-rig"
-    if entry.get("shots") is None and not one:
+    named = entry.get("view_names")
+    if entry.get("shots") is None and not one and not named:
         return int(entry["rows"])
-    if not info or "views" not in info:
+    if not info or "views" not in info or (named and "view_names" not in info):
         return None
-    per_shot = _counts(info, "views", entry["camera_set"], lo=1)
+    if named:  # the members of each shot that are named (a rig without them keeps no row)
+        per_shot = [sum(v in named for v in names) for names in _names(info, entry["camera_set"])]
+    else:
+        per_shot = _counts(info, "views", entry["camera_set"], lo=1)
     if entry.get("shots") is not None and any(s >= len(per_shot) for s in entry["shots"]):
         raise InputError(f"dataset.json: camera_sets.{entry['camera_set']}: positions and views differ in length")
     shots = range(len(per_shot)) if entry.get("shots") is None else entry["shots"]
-    return sum(1 if one else per_shot[s] for s in shots)
+    return sum(min(1, per_shot[s]) if one else per_shot[s] for s in shots)
+
+
+def _names(info: dict, camera_set: str) -> list[list[str]]:
+    """``dataset.json`` ``camera_sets.<set>.view_names``: each shot's view names (a one-line error otherwise)."""
+    v = info.get("view_names")
+    if not isinstance(v, list) or not all(isinstance(x, list) and all(isinstance(n, str) for n in x) for x in v):
+        raise InputError(f"dataset.json: camera_sets.{camera_set}.view_names: must be a list of lists of view names")
+    return v
 
 
 # ---------------------------------------------------------------------- seeded tree splits
@@ -203,14 +219,14 @@ class Splits:
 
 def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None = None,
                    val_fraction: float | None = None, splits=("train", "val"), camera_set=None, material=None,
-                   views: str = "all", view_seed: int = 0) -> Splits:
+                   views: str = "all", view_seed: int = 0, view=None) -> Splits:
     """The trees and shard entries of each split, re-split by seed or the manifest's own.
 
     With ``split_seed`` (a non-negative integer): :func:`split_seed` over every tree of the dataset
     (``split_trees`` of them, ``val_fraction`` for validation, default 0.2), giving the splits ``train`` and
     ``val`` (``splits`` must be among them). Without it: the manifest's splits (``split_trees`` and
-    ``val_fraction`` are then refused). ``camera_set``, ``material``, ``views`` and ``view_seed`` are passed
-    to :meth:`Dataset.select <orchardgen.dataset.reader.Dataset.select>`. ``record``: ``{"split_seed",
+    ``val_fraction`` are then refused). ``camera_set``, ``material``, ``views``, ``view_seed`` and ``view`` are
+    passed to :meth:`Dataset.select <orchardgen.dataset.reader.Dataset.select>`. ``record``: ``{"split_seed",
     "split_trees", "val_fraction", "trees": {split: [...]}}`` (the seed's draw, or the manifest's split)."""
     seed = split_seed
     splits = (splits,) if isinstance(splits, str) else tuple(splits)
@@ -221,7 +237,7 @@ def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None
             raise InputError("--val-fraction: only with --split-seed")
         trees = {s: sorted(ds.splits.get(s, [])) for s in splits}
         entries = {s: ds.select(split=s, camera_set=camera_set, material=material, views=views,
-                                view_seed=view_seed) for s in splits}
+                                view_seed=view_seed, view=view) for s in splits}
         record = {"split_seed": None, "split_trees": None, "val_fraction": None, "trees": trees}
         return Splits(trees, entries, record)
     unknown = [s for s in splits if s not in ("train", "val")]
@@ -232,7 +248,7 @@ def resolve_splits(ds, *, split_seed: int | None = None, split_trees: int | None
     drawn = {"train": train, "val": val}
     trees = {s: drawn[s] for s in splits}
     entries = {s: ds.select(tree=trees[s], camera_set=camera_set, material=material, views=views,
-                            view_seed=view_seed) for s in splits}
+                            view_seed=view_seed, view=view) for s in splits}
     record = {"split_seed": int(seed), "split_trees": len(train) + len(val), "val_fraction": float(frac),
               "trees": dict(drawn)}
     return Splits(trees, entries, record)
@@ -255,14 +271,26 @@ def entries_for(data_dir, splits=None):
 def split_entries(data_dir, splits, split_draw: dict | None = None, camera_set=None) -> tuple[dict, dict]:
     """``({split: shard entries}, record)`` of ``splits``: the manifest's split, or the trees re-drawn at read
     time when ``split_draw`` holds a ``split_seed`` (with ``split_trees``, ``val_fraction``;
-    :func:`orchardgen.dataset.select.resolve_splits`, ``camera_set`` position ranges too). Each entry is a
-    copy labelled with the split it was selected for (``selected_as``, what
+    :func:`orchardgen.dataset.select.resolve_splits`, ``camera_set`` position ranges too), and the frames its
+    selection keeps (``camera_sets``, ``materials``, ``views``: :class:`orchardgen.splits.SplitDraw`). Each entry
+    is a copy labelled with the split it was selected for (``selected_as``, what
     :func:`orchardgen.depth.pairs.pairs_of` gives its frames); ``record`` (the draw) goes into the output."""
     from orchardgen import dataset
 
     d = {k: v for k, v in (split_draw or {}).items() if v is not None}
-    res = resolve_splits(dataset.open(data_dir), splits=tuple(dict.fromkeys(splits)), camera_set=camera_set, **d)
+    sets, materials, names = (list(d.pop(k, None) or []) for k in ("camera_sets", "materials", "views"))
+    if sets and camera_set:
+        raise InputError(f"camera sets chosen twice: {list(camera_set)} and the selection's {sets}")
+    res = resolve_splits(dataset.open(data_dir), splits=tuple(dict.fromkeys(splits)), camera_set=camera_set or
+                         sets or None, material=materials or None, view=names or None, **d)
+    if selects(split_draw):
+        res.record["selection"] = {"camera_sets": sets, "materials": materials, "views": names}
     return {s: [{**e, "selected_as": s} for e in res.entries[s]] for s in res.entries}, res.record
+
+
+def selects(split_draw: dict | None) -> bool:
+    """Whether ``split_draw`` keeps only some frames (camera sets, materials or views)."""
+    return any((split_draw or {}).get(k) for k in ("camera_sets", "materials", "views"))
 
 
 def seeded(split_draw: dict | None) -> bool:

@@ -173,10 +173,15 @@ def split_of_run(run_dir) -> dict | None:
 
 
 def _draw_options(record: dict | None) -> dict:
-    """The ``split_draw`` options that re-draw a recorded split (none for the manifest's split)."""
-    if not record or record.get("split_seed") is None:
+    """The ``split_draw`` options that re-draw a recorded split and its frame selection (none for the manifest's
+    split of every frame)."""
+    if not record:
         return {}
-    return {k: record.get(k) for k in ("split_seed", "split_trees", "val_fraction")}
+    sel = record.get("selection") if isinstance(record.get("selection"), dict) else {}
+    out = {k: sel.get(k) or None for k in ("camera_sets", "materials", "views") if sel.get(k)}
+    if record.get("split_seed") is not None:
+        out.update({k: record.get(k) for k in ("split_seed", "split_trees", "val_fraction")})
+    return out
 
 
 class RefineLearner(Learner):

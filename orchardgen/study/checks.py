@@ -31,24 +31,32 @@ def known_predictor(name: str) -> bool:
     return name in predictor.BUILTIN or any(f.matches(name) for f in predictor.FAMILIES)
 
 
-def _camera_sets(rec, label: str) -> set[str]:
-    """The camera sets of dataset ``label``: a built dataset's manifest, or a dataset recipe's (planned, not
-    rendered)."""
+def _have(rec, label: str) -> tuple[set[str], set[str]]:
+    """The camera sets and materials of dataset ``label``: a built dataset's manifest, a planned one's plan, or
+    a dataset recipe's (planned, not rendered)."""
     spec = rec.datasets[label]
     if spec.path is not None:
         from orchardgen.dataset import manifest
+        from orchardgen.dataset import plan as plans
 
-        return set(manifest.load(rec.path(spec.path)).get("camera_sets") or {})
+        d = Path(rec.path(spec.path))
+        if (d / "dataset.json").is_file():
+            man = manifest.load(d)
+            return set(man.get("camera_sets") or {s["camera_set"] for s in man["shards"]}), \
+                {s["material"] for s in man["shards"]}
+        tasks = plans.load_plan(d)["tasks"]
+        return {t["camera_set"] for t in tasks}, {t["material"] for t in tasks}
     from orchardgen.dataset import recipe as drecipes
 
-    return set(drecipes.load(rec.path(spec.recipe)).camera_sets)
+    r = drecipes.load(rec.path(spec.recipe))
+    return set(r.camera_sets), set(r.materials)
 
 
 def _check_sets(rec, labels, selections, key: str) -> None:
     from orchardgen.dataset.select import parse_camera_sets
 
     for label in labels:
-        have = _camera_sets(rec, label)
+        have = _have(rec, label)[0]
         for sel in parse_camera_sets(list(selections), key) or []:
             if sel.name not in have:
                 raise InputError(f"{key}: {sel.name!r} is not a camera set of dataset {label}"
@@ -67,20 +75,36 @@ def check_out(rec, out) -> None:
             raise InputError(f"--out: {out} {how} the input dataset {label} ({d}); give the study its own folder")
 
 
-def check_inputs(rec, out, recipe_path=None) -> None:
-    """Every path, predictor and camera set the study ``rec`` will use, and its OUT (see the module notes); a
-    recipe key's refusal names ``recipe_path`` too."""
+def _check_materials(rec, labels, materials, key: str) -> None:
+    for label in labels:
+        have = _have(rec, label)[1]
+        for m in materials:
+            if m not in have:
+                raise InputError(f"{key}: {m!r} is not a material of dataset {label} (it has: {', '.join(sorted(have))})")
+
+
+def _check_selection(rec, labels, sel, key: str) -> None:
+    _check_sets(rec, labels, sel.camera_sets, f"{key}.camera_sets")
+    _check_materials(rec, labels, sel.materials, f"{key}.materials")
+
+
+def check_inputs(rec, out, recipe_path=None, planned: bool = False) -> None:
+    """Every path, predictor, camera set and material the study ``rec`` will use, and its OUT (see the module
+    notes); a recipe key's refusal names ``recipe_path`` too. ``planned``: a dataset ``path`` may be planned and
+    not built (``plan.json``: what the dry run counts frames on)."""
     check_out(rec, out)
     try:
-        _check_recipe(rec)
+        _check_recipe(rec, planned)
     except InputError as exc:
         raise InputError(f"{recipe_path}: {exc}" if recipe_path else str(exc)) from None
 
 
-def _check_recipe(rec) -> None:
+def _check_recipe(rec, planned: bool = False) -> None:
     for label, spec in rec.datasets.items():
         if spec.path is not None:
             p = _exists(rec, spec.path, f"datasets.{label}.path")
+            if planned and not (Path(p) / "dataset.json").is_file() and (Path(p) / "plan.json").is_file():
+                continue
             if not (Path(p) / "dataset.json").is_file():
                 raise InputError(f"datasets.{label}.path: {spec.path}: not a finished dataset (no dataset.json)")
         else:
@@ -104,8 +128,12 @@ def _check_recipe(rec) -> None:
             _exists(rec, ft.init, "finetune.init")
         for c in ft.compositions:
             _check_sets(rec, ft.datasets, c.camera_sets, f"finetune.compositions.{c.name}.camera_sets")
-    if an.enabled and an.camera_sets:
-        _check_sets(rec, an.datasets, an.camera_sets, "anchor.camera_sets")
+            _check_materials(rec, ft.datasets, c.materials or [], f"finetune.compositions.{c.name}.materials")
+    used = set(rec.datasets)  # the recipe's [select] holds for every step without its own
+    _check_selection(rec, sorted(used), rec.select, "select")
+    for key, part in (("calibration", rec.calibration), ("anchor", an), ("finetune", ft), ("refine", rf)):
+        if part.enabled and part.select is not None:
+            _check_selection(rec, part.datasets, part.select, f"{key}.select")
     if rf.enabled:
         if rf.config is not None:
             _exists(rec, rf.config, "refine.config")

@@ -26,16 +26,19 @@ def _stopped(summary: dict) -> dict:
 
 # ---------------------------------------------------------------------------------------- DA2 fine-tuning
 
-def finetune_config(path, *, seed: int, box_mode: str, camera_sets, init_tiny: bool, split: SplitDraw,
+def finetune_config(path, *, seed: int, box_mode: str, select, target: str, init_tiny: bool, split: SplitDraw,
                     overrides: dict):
-    """The training configuration ``path`` with the study's settings: box mode, composition, seed, tree split,
+    """The training configuration ``path`` with the study's settings: box mode, the frames (``select``: its
+    camera sets, materials and rig views replace the file's, empty = all), training ``target``, seed, tree split,
     ``overrides`` (field → value; None: the file's)."""
     from orchardgen.config import override
     from orchardgen.train import config as configs
 
     cfg = configs.load(path)
     given = {"box_mode": ("finetune.box_modes", box_mode), "seed": ("seeds", seed),
-             "camera_sets": ("finetune.compositions.camera_sets", None if camera_sets is None else list(camera_sets))}
+             "camera_sets": ("select.camera_sets", list(select.camera_sets)),
+             "materials": ("select.materials", list(select.materials)),
+             "rig_views": ("select.views", list(select.views)), "target": ("datasets.target", target)}
     given.update({k: (f"finetune.{k}", v) for k, v in overrides.items()})
     cfg = replace(override(cfg, given), split_seed=None)  # the study's seed draws the trees
     cfg = configs.with_split(cfg, split.split_seed, split.split_trees, split.val_fraction)

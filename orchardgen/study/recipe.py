@@ -8,16 +8,40 @@ from pathlib import Path
 
 from orchardgen.config import Table, check_schema, fill, opt
 from orchardgen.errors import InputError
+from orchardgen.splits import SplitDraw, describe
 
 SCHEMA = "orchardgen.study/1"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 BOX_MODES = ("none", "union", "weighted", "balanced", "anchor")
+TARGETS = ("trunk", "tree")  # a dataset's mask: fitted, trained and selected on
+MASKINGS = ("target", "none")  # [finetune] masking: the dataset's target, or every pixel with GT ("No mask")
 
 
 def _names(values, t: Table, key: str) -> None:
     for v in values:
         if not _NAME.match(v):
             t.fail(key, f"{v!r} is not a name (letters, digits, '_', '.', '-')")
+
+
+@dataclass(frozen=True)
+class Select:
+    """A frame selection (``[select]``, ``[calibration.select]``, …): each list empty = every one."""
+
+    materials: list[str] = opt([], doc="bark materials (App. B: bark_brown_02)")
+    camera_sets: list[str] = opt([], doc="camera sets, with position ranges (cam[0:4])")
+    views: list[str] = opt([], doc="rig members (l, r, c; App. B: l and r, no centre)")
+
+    def config_check(self, t: Table):
+        _names(self.materials, t, "materials")
+        _names(self.views, t, "views")
+
+    def draw(self, seed: int | None, split_trees: int | None, val_fraction: float | None) -> SplitDraw:
+        """The trees of ``seed`` and this selection, as every reader takes them."""
+        return SplitDraw(seed, split_trees, val_fraction, tuple(self.camera_sets) or None,
+                         tuple(self.materials) or None, tuple(self.views) or None)
+
+    def describe(self) -> str:
+        return describe(self.materials, self.camera_sets, self.views)
 
 
 @dataclass(frozen=True)
@@ -28,6 +52,8 @@ class DatasetSpec:
     masks: list[str] | None = opt(None, choices=("trunk", "tree", "spur", "branch", "box"),
                                   doc="masks eval scores on this dataset (default: calibration.eval_masks); "
                                       "a trunk-only dataset has no spur or branch pixels")
+    target: str = opt("trunk", choices=TARGETS, doc="the mask the study fits, trains and selects on (TRUNK: trunk;"
+                      " SPUR: tree, the paper's SPUR 'trunk mask' being the whole tree)")
 
     def config_check(self, t: Table):
         if (self.path is None) == (self.recipe is None):
@@ -69,7 +95,7 @@ class ModelSpec:
 class Calibration:
     enabled: bool = opt(True)
     datasets: list[str] = opt(["TRUNK", "SPUR"])
-    mask: str = opt("trunk", choices=("trunk", "tree", "spur", "branch", "box"))
+    select: Select | None = opt(None, doc="the frames calibrated on (default: the recipe's [select])")
     winsor: str = opt("0,100;1,99;2,98;3,97;5,95;10,90")
     erosion: str = opt("0,1,2,3,5,10")
     min_gt_std: str = opt("0,0.02,0.05,0.10,0.25")
@@ -83,7 +109,7 @@ class Anchor:
     datasets: list[str] = opt(["TRUNK", "SPUR"])
     lambdas: str = opt("0,1e-5,1e-4,0.005,0.05,0.1,0.25,1,2")
     box_depth: str = opt("gt", choices=("gt", "geometry"))
-    camera_sets: list[str] = opt([])
+    select: Select | None = opt(None, doc="the frames the anchors are swept on (default: the recipe's [select])")
 
 
 @dataclass(frozen=True)
@@ -91,6 +117,14 @@ class Composition:
     name: str = opt()
     camera_sets: list[str] = opt(min_len=1)
     box_mode: str = opt("none", choices=BOX_MODES)
+    materials: list[str] | None = opt(None, doc="default: [finetune.select]'s, else [select]'s")
+    views: list[str] | None = opt(None, doc="default: [finetune.select]'s, else [select]'s")
+    target: str | None = opt(None, choices=(*TARGETS, "all"), doc="trained on (all: every pixel with GT, 'No"
+                             " mask'); default: each of [finetune] masking")
+
+    def config_check(self, t: Table):
+        _names(self.materials or [], t, "materials")
+        _names(self.views or [], t, "views")
 
 
 @dataclass(frozen=True)
@@ -101,6 +135,11 @@ class Finetune:
     init: str = opt("tiny", doc="tiny (random, NOT PRETRAINED) or a DA2 directory / .pth (make study WEIGHTS=)")
     box_modes: list[str] = opt(["none", "union", "weighted", "balanced", "anchor"], choices=BOX_MODES)
     compositions: tuple[Composition, ...] = opt(())
+    select: Select | None = opt(None, doc="the box-mode runs' frames and the compositions' materials and views"
+                                " (default: the recipe's [select])")
+    masking: list[str] = opt(["target"], choices=MASKINGS, min_len=1,
+                             doc="the compositions are trained once per masking: target (the dataset's mask) and"
+                                 " none (every pixel with GT: Table 5's 'No mask' rows)")
     epochs: int | None = opt(None, lo=1)
     patience: int | None = opt(None, lo=0)
     size: int | None = opt(None, lo=14)
@@ -128,7 +167,9 @@ class Refine:
     epochs: int | None = opt(None, lo=1)
     size: str | None = opt(None)
     dino: str | None = opt(None)
-    target: str | None = opt(None, choices=("trunk", "tree", "spur"))
+    target: str | None = opt(None, choices=("trunk", "tree", "spur"), doc="default: the dataset's target")
+    select: Select | None = opt(None, doc="the frames the refiners train and score on (default: the recipe's"
+                                " [select])")
 
     def variant_of(self, source: str) -> str | None:
         """The fine-tuning variant a ``ft:VARIANT`` source names, else None."""
@@ -146,6 +187,7 @@ class StudyRecipe:
     split_trees: int | None = opt(None, lo=2)
     val_fraction: float | None = opt(None, lo=0, hi=1, lo_open=True)
     datasets: dict[str, DatasetSpec] = opt({})
+    select: Select = opt(Select(), doc="every step's frames unless the step has its own [STEP.select]")
     models: tuple[ModelSpec, ...] = opt(())
     calibration: Calibration = opt(Calibration())
     anchor: Anchor = opt(Anchor())
@@ -178,6 +220,8 @@ class StudyRecipe:
         _names(comps, t, "finetune.compositions")
         if len(set(comps)) != len(comps):
             t.fail("finetune.compositions", f"names repeat: {comps}")
+        if len(set(self.finetune.masking)) != len(self.finetune.masking):
+            t.fail("finetune.masking", f"name each masking once: {self.finetune.masking}")
         if self.refine.enabled and self.refine.input and self.refine.input not in names:
             t.fail("refine.input", f"{self.refine.input!r} is not one of the models {names}")
         if self.refine.enabled and not self.refine.input and not self.models:
@@ -207,6 +251,10 @@ class StudyRecipe:
             missing = [d for d in rf.datasets if d not in ft.datasets]
             if missing:
                 t.fail("refine.sources", f"{src!r}: datasets {missing} are not fine-tuned ([finetune] datasets)")
+
+    def selection(self, step: str) -> Select:
+        """The frames ``step`` (calibration, anchor, finetune, refine) reads: its own [STEP.select], else [select]."""
+        return getattr(self, step).select or self.select
 
     def path(self, p: str) -> str:
         """A recipe path: absolute, or relative to the recipe's folder."""

@@ -61,11 +61,16 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
     steps: list[Step] = []
     add = steps.append
 
-    def draw(seed) -> SplitDraw:
-        return SplitDraw(seed, rec.split_trees, rec.val_fraction)
+    def draw(seed, sel) -> SplitDraw:
+        return sel.draw(seed, rec.split_trees, rec.val_fraction)
 
-    def scoring(seed) -> calib.Scoring:
-        return calib.Scoring(split=draw(seed))
+    def scoring(seed, sel) -> calib.Scoring:
+        return calib.Scoring(split=draw(seed, sel))
+
+    def reads(seed, sel, views="all", **more) -> dict:
+        """What a step that reads frames puts in its meta: the draw it reads (``reads``: the dry run counts its
+        frames) and its selection as a line (the tables group by it)."""
+        return {"reads": {"draw": draw(seed, sel), "views": views}, "selection": sel.describe(), **more}
 
     def tag(seed):
         return f"s{seed}"
@@ -93,6 +98,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
 
     # ---- predictions and calibration, per dataset and model
     c, a = rec.calibration, rec.anchor
+    sel_c, sel_a = rec.selection("calibration"), rec.selection("anchor")
     grid = dict(winsor=calib.pairs(c.winsor, "calibration.winsor"),
                 erosion=calib.numbers(c.erosion, "calibration.erosion", int, calib.MAX_EROSION),
                 min_gt_std=calib.numbers(c.min_gt_std, "calibration.min_gt_std"),
@@ -132,18 +138,20 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
             anchored = a.enabled and label in a.datasets
             if not (calibrated or anchored):
                 continue
+            target = rec.datasets[label].target  # fitted on (eval scores each of masks_of)
             for seed in rec.seeds:
                 base = out / "calib" / label / m.name / tag(seed)
-                sm = {**meta, "seed": seed}
+                sm = {**meta, "seed": seed, **reads(seed, sel_c, target=target)}
                 sid = f"sweep:{label}:{m.name}:{tag(seed)}"
                 best = str(base / "sweep" / "best.json")
-                add(Step(sid, "sweep", calib.SweepJob(ds, m.name, str(base / "sweep"), c.mask, **grid,
-                                                      scoring=scoring(seed)),
+                add(Step(sid, "sweep", calib.SweepJob(ds, m.name, str(base / "sweep"), target, **grid,
+                                                      scoring=scoring(seed, sel_c)),
                          [best, str(base / "sweep" / "sweep.csv")], [pid], cost_s=0.2 * n, meta=sm))
                 if calibrated:
                     fid = f"fit:{label}:{m.name}:{tag(seed)}"
                     cpath = str(base / "calib.json")
-                    add(Step(fid, "fit", calib.FitJob(ds, m.name, cpath, c.mask, best=best, scoring=scoring(seed)),
+                    add(Step(fid, "fit", calib.FitJob(ds, m.name, cpath, target, best=best,
+                                                      scoring=scoring(seed, sel_c)),
                              [cpath], [sid], cost_s=0.1 * n, meta=sm))
                     cal = f"{m.name}_cal_s{seed}"
                     aid = f"apply:{label}:{m.name}:{tag(seed)}"
@@ -153,33 +161,46 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                     for mask in masks_of(label):
                         ep = str(base / f"eval_val_{mask}.json")
                         add(Step(f"eval:{label}:{cal}:{mask}", "eval",
-                                 calib.EvalJob(ds, cal, ep, mask=mask, plots=False, scoring=scoring(seed)),
+                                 calib.EvalJob(ds, cal, ep, mask=mask, plots=False, scoring=scoring(seed, sel_c)),
                                  [ep], [aid], cost_s=0.05 * n, meta={**sm, "mask": mask, "set": cal}))
                 if anchored:
                     apath = str(base / "anchor.json")
                     add(Step(f"anchor:{label}:{m.name}:{tag(seed)}", "anchor",
                              calib.AnchorJob(ds, m.name, apath, best=best, box_depth=a.box_depth, lambdas=lambdas,
-                                             camera_sets=tuple(a.camera_sets), scoring=scoring(seed)),
-                             [apath], [sid], cost_s=0.2 * n, meta=sm))
+                                             scoring=scoring(seed, sel_a)),
+                             [apath], [sid], cost_s=0.2 * n, meta={**sm, **reads(seed, sel_a, target=target)}))
 
     # ---- fine-tuning per box-loss mode and composition, per seed
     ft = rec.finetune
     if ft.enabled:
-        variants = [("mode", bm, bm, None) for bm in ft.box_modes]
-        variants += [("composition", v.name, v.box_mode, list(v.camera_sets)) for v in ft.compositions]
+        from orchardgen.study.recipe import Select
+
+        sel_f = rec.selection("finetune")
+        # (group, variant, box mode, selection, target: None = the dataset's); each composition once per masking
+        # (run and set names of the dataset's target unchanged: a refiner source ft:VARIANT names them)
+        variants = [("mode", bm, bm, sel_f, None) for bm in ft.box_modes]
+        for v in ft.compositions:
+            comp = Select(sel_f.materials if v.materials is None else v.materials, list(v.camera_sets),
+                          sel_f.views if v.views is None else v.views)
+            targets = [v.target] if v.target else [None if mk == "target" else "all" for mk in ft.masking]
+            variants += [("composition", v.name + ("" if t in (None, "trunk", "tree") else f"_{t}"), v.box_mode,
+                          comp, t) for t in targets]
         tiny = ft.init == "tiny"
         sizes = {"epochs": ft.epochs, "patience": ft.patience, "size": ft.size, "batch_size": ft.batch_size,
                  "max_steps_per_epoch": ft.max_steps_per_epoch}
         for label in ft.datasets:
             d, ds = data[label], str(data[label])
             n = fcount(label)
-            for (group, vname, bm, sets), seed in itertools.product(variants, rec.seeds):
+            for (group, vname, bm, sel, target), seed in itertools.product(variants, rec.seeds):
                 run = out / "finetune" / label / f"{group}_{vname}" / f"s{seed}"
-                meta = {"dataset": label, "group": group, "variant": vname, "box_mode": bm,
-                        "camera_sets": sets, "seed": seed, "init": ft.init, "run": str(run)}
+                target = target or rec.datasets[label].target
                 tid = f"train:{label}:{group}_{vname}:s{seed}"
-                cfg = learners.finetune_config(rec.path(ft.config), seed=seed, box_mode=bm, camera_sets=sets,
-                                               init_tiny=tiny, split=draw(seed), overrides=sizes)
+                cfg = learners.finetune_config(rec.path(ft.config), seed=seed, box_mode=bm, select=sel,
+                                               target=target, init_tiny=tiny, split=draw(seed, sel), overrides=sizes)
+                meta = {"dataset": label, "group": group, "variant": vname, "box_mode": bm,
+                        "camera_sets": list(sel.camera_sets) or None, "seed": seed, "init": ft.init, "run": str(run),
+                        "masking": "none" if target == "all" else "target",
+                        **reads(seed, sel, cfg.views, target=target)}
                 add(Step(tid, "train", learners.FineTuneJob(ds, str(run), cfg, None if tiny else rec.path(ft.init)),
                          [str(run / "summary.json"), str(run / "best")], [first[label]],
                          cost_s=(20 if tiny else 600) + 0.05 * n * (ft.epochs or 3), resume=str(run), meta=meta))
@@ -190,14 +211,14 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                 # predict="all": every frame, since the seed's validation trees are not the manifest's; eval then
                 # scores the seed's own validation frames
                 job = PredictJob(ds, name, run_dir=str(run), input_size=ft.input_size,
-                                 **({"split": "val", "split_draw": draw(seed)} if predict == "val" else {}))
+                                 **({"split": "val", "split_draw": draw(seed, sel)} if predict == "val" else {}))
                 pid = f"ft_predict:{label}:{group}_{vname}:s{seed}"
                 add(Step(pid, "ft_predict", job, [str(d / "predictions" / name / "predictions.json")], [tid],
                          cost_s=0.3 * n, meta={**meta, "set": name}))
                 for mask in masks_of(label):
                     jp = str(run / f"eval_val_{mask}.json")
                     add(Step(f"eval:{label}:{name}:{mask}", "eval",
-                             calib.EvalJob(ds, name, jp, mask=mask, plots=False, scoring=scoring(seed)),
+                             calib.EvalJob(ds, name, jp, mask=mask, plots=False, scoring=scoring(seed, sel)),
                              [jp], [pid], cost_s=0.05 * n, meta={**meta, "mask": mask, "set": name}))
 
     # ---- refiner grid, per seed
@@ -214,6 +235,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
         return start, f"predict:{label}:{start}"
 
     if rf.enabled:
+        sel_r = rec.selection("refine")
         start = rf.input or rec.models[0].name
         config = rf.config and rec.path(rf.config)
         dino = rf.dino if rf.dino in (None, "tiny") else rec.path(rf.dino)
@@ -227,19 +249,21 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                 for seed in rec.seeds:
                     src, dep = refine_input(label, start, source, seed)
                     run = out / "refine" / label / cname / f"s{seed}"
-                    meta = {"dataset": label, "config": cname, "model": model, "inputs": inputs, "pairs": pairs,
-                            "fusion": fusion, "seed": seed, "source": source, "input_set": src, "run": str(run),
-                            "dino": rf.dino or ("tiny" if model == "dino" else None)}
                     cfg = learners.refiner_config(config, src, {
                         "model": model, "inputs": inputs, "pairs": pairs, "fusion": fusion, "seed": seed,
-                        "epochs": rf.epochs, "size": rf.size, "dino": dino, "target": rf.target})
+                        "epochs": rf.epochs, "size": rf.size, "dino": dino,
+                        "target": rf.target or rec.datasets[label].target})
+                    meta = {"dataset": label, "config": cname, "model": model, "inputs": inputs, "pairs": pairs,
+                            "fusion": fusion, "seed": seed, "source": source, "input_set": src, "run": str(run),
+                            "dino": rf.dino or ("tiny" if model == "dino" else None),
+                            **reads(seed, sel_r, target=cfg.target)}
                     rid = f"refine:{label}:{cname}:s{seed}"
-                    add(Step(rid, "refine", learners.RefineJob(ds, str(run), cfg, draw(seed)),
+                    add(Step(rid, "refine", learners.RefineJob(ds, str(run), cfg, draw(seed, sel_r)),
                              [str(run / "summary.json"), str(run / "best")],
                              [dep], cost_s=15 + 0.1 * n * (rf.epochs or 5), resume=str(run), meta=meta))
                     name = f"rf_{cname}_s{seed}"
                     add(Step(f"rf_predict:{label}:{cname}:s{seed}", "rf_predict",
-                             learners.RefinePredictJob(str(run), ds, name, "val"),
+                             learners.RefinePredictJob(str(run), ds, name, "val", draw(seed, sel_r)),
                              [str(d / "predictions" / name / "predictions.json")], [rid], cost_s=5 + 0.05 * n,
                              meta={**meta, "set": name}))
 

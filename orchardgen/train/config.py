@@ -78,6 +78,8 @@ class TrainConfig:
     materials: list[str] = opt([], section="data", doc="[] = every bark material (the paper's ablations: bark_brown_02)")
     views: str = opt("all", choices=("all", "one-per-rig"), section="data",
                      doc="one-per-rig: one view of each stereo rig, seeded per tree, set and shot")
+    rig_views: list[str] = opt([], section="data", doc="[] = every view of a rig; [\"l\", \"r\"]: only those "
+                               "(one-per-rig then draws among them; the paper: l or r, no centre)")
     silog_lambda: float = opt(0.5, lo=0, hi=1, section="loss")
     box_mode: str = opt("none", choices=_box_modes, section="loss")
     box_lambda: float = opt(0.2, lo=0, section="loss", doc="λ of the anchor mode's L1 box term")

@@ -121,7 +121,7 @@ class ShardFrames(torch.utils.data.IterableDataset):
                  camera_sets=None, shuffle_buffer: int = 32, depth_range=(0.05, 20.0), rank: int = 0, world: int = 1,
                  camera_order: int | None = None, split_seed: int | None = None, split_trees: int | None = None,
                  val_fraction: float | None = None, views: str = "all", view_seed: int = 0, materials=None,
-                 all_mask: bool = False):
+                 all_mask: bool = False, rig_views=None):
         from orchardgen import dataset
         from orchardgen.dataset.select import resolve_splits
 
@@ -138,7 +138,8 @@ class ShardFrames(torch.utils.data.IterableDataset):
         # and views; split_record says which trees (written into the run's outputs).
         res = resolve_splits(dataset.open(data_dir), split_seed=split_seed, split_trees=split_trees,
                              val_fraction=val_fraction, splits=(split,), camera_set=self.camera_sets, views=views,
-                             view_seed=view_seed, material=list(materials) if materials else None)
+                             view_seed=view_seed, material=list(materials) if materials else None,
+                             view=list(rig_views) if rig_views else None)
         self._entries = [e for e in res.entries[split] if e["rows"] > 0]
         self.split_record = res.record
         if not self._entries:
@@ -246,9 +247,9 @@ class ShardFrames(torch.utils.data.IterableDataset):
 def frame_options(cfg) -> dict:
     """The :class:`ShardFrames` keywords of a training configuration's frame selection: the seeded tree
     split (``split_seed``, ``split_trees``, ``val_fraction``), ``views`` (one view per rig seeded by the
-    run's seed), the bark ``materials`` and, for target ``all``, its mask."""
+    run's seed), the bark ``materials``, the ``rig_views`` and, for target ``all``, its mask."""
     out = {"views": cfg.views, "view_seed": cfg.seed, "materials": list(cfg.materials) or None,
-           "all_mask": cfg.target == "all"}
+           "all_mask": cfg.target == "all", "rig_views": list(cfg.rig_views) or None}
     if cfg.split_seed is not None:
         out.update(split_seed=cfg.split_seed, split_trees=cfg.split_trees, val_fraction=cfg.val_fraction)
     return out
