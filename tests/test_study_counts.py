@@ -1,0 +1,118 @@
+"""The paper study's frames per table and seed (App. B), counted by `orchardgen study --dry-run` from PLANNED
+datasets (datasets/paper_*.toml planned, nothing rendered), and the recipe's selection keys as the steps carry
+them (meta selection / target: what the tables group by)."""
+
+import re
+from dataclasses import replace
+
+import pytest
+
+from orchardgen.dataset import plan as plans
+from orchardgen.dataset import recipe as drecipes
+from tests.conftest import ROOT
+
+
+@pytest.fixture(scope="module")
+def paper_dry(tmp_path_factory):
+    """studies/paper.toml over the paper's two datasets as planned (10 of the recipes' generated trees: the
+    trees of one seed), its weights stand-in files: the dry run's output."""
+    from click.testing import CliRunner
+
+    from orchardgen.cli import main
+
+    tmp = tmp_path_factory.mktemp("paper_dry")
+    for label in ("trunk", "spur"):
+        r = drecipes.load(ROOT / "datasets" / f"paper_{label}.toml")
+        r.generate = [replace(g, count=10) for g in r.generate]
+        plan, trees = plans.resolve(r)
+        plans.write_plan(plan, tmp / f"paper_{label}", trees)
+    (tmp / "w" / "dinov2-large").mkdir(parents=True)
+    (tmp / "w" / "depth_anything_v2_vitl.pth").write_bytes(b"")
+    text = (ROOT / "studies" / "paper.toml").read_text()
+    text = text.replace('"../data/', f'"{tmp}/').replace('"../weights/', f'"{tmp}/w/').replace('"../', f'"{ROOT}/')
+    (tmp / "paper.toml").write_text(text)
+    res = CliRunner().invoke(main, ["study", str(tmp / "paper.toml"), "--out", str(tmp / "out"), "--dry-run"])
+    assert res.exit_code == 0, res.output
+    assert not (tmp / "out").exists()
+    return res.output
+
+
+def _rows(output):
+    """(paper tables, table, dataset, variant) → (train, val, the rest of the line)."""
+    out = {}
+    for line in output.splitlines():
+        m = re.match(r"^  Table (\S+(?:, \S+)*)\s+(calibration|anchors|compositions|box modes|refiners)\s+(\S+)\s+"
+                     r"(.+?)\s+(\d+) / (\d+)  \((.*)\)$", line)
+        if m:
+            out[(m[1], m[2], m[3], m[4])] = (int(m[5]), int(m[6]), m[7])
+    return out
+
+
+def test_paper_dry_run_counts_app_b(paper_dry):
+    rows = _rows(paper_dry)
+    # App. B: 432 training and 108 validation frames per composition and box mode (8 + 2 trees x 54 rigs, one
+    # view each, l or r), bark_brown_02 only; both halves (TRUNK Tables 4-6, SPUR 11-12), with and without mask
+    for label, comp, modes in (("TRUNK", "4, 5", "6"), ("SPUR", "11", "12")):
+        ft = {k: v for k, v in rows.items() if k[2] == label and k[1] in ("compositions", "box modes")}
+        assert {k[3] for k in ft if k[1] == "compositions"} == {
+            "half_and_half", "box_only", "cam_only", "half_and_half_all", "box_only_all", "cam_only_all"}
+        assert {k[3] for k in ft if k[1] == "box modes"} == {"none", "union", "weighted", "balanced", "anchor"}
+        assert {k[0] for k in ft if k[1] == "compositions"} == {comp}
+        assert {k[0] for k in ft if k[1] == "box modes"} == {modes}
+        for (_, table, _, variant), (train, val, how) in ft.items():
+            assert (train, val) == (432, 108), (label, variant)
+            assert how.startswith("bark_brown_02 · ") and "views l,r · one view per rig" in how
+            assert how.endswith("mask all" if variant.endswith("_all") else
+                                "mask trunk" if label == "TRUNK" else "mask tree")
+        # the box-loss runs read the box family only
+        assert "box_cam, box_ref ·" in ft[(modes, "box modes", label, "anchor")][2]
+        # calibration and anchors: box_cam l/r, bark_brown_02 (96 frames per tree: 768 + 192)
+        for table in ("calibration", "anchors"):
+            (key, (train, val, how)), = [(k, v) for k, v in rows.items() if k[1] == table and k[2] == label]
+            assert (train, val) == (768, 192) and how.startswith("bark_brown_02 · box_cam · views l,r")
+        # refiners: every configuration on the box family's l/r views (108 per tree)
+        (key, (train, val, how)), = [(k, v) for k, v in rows.items() if k[1] == "refiners" and k[2] == label]
+        assert (train, val) == (864, 216) and key[3] == "144 configurations"
+    assert len(rows) == 2 * (2 + 6 + 5 + 1)
+
+
+def test_counts_come_from_the_plan(tmp_path):
+    """The same selection on the planned dataset, without the material: four barks, four times the frames."""
+    from orchardgen.dataset import reader
+    from orchardgen.splits import SplitDraw
+    from orchardgen.study.counts import frames_read
+
+    r = drecipes.load(ROOT / "datasets" / "paper_spur.toml")
+    r.generate = [replace(g, count=10) for g in r.generate]
+    ds = reader.planned(plans.resolve(r)[0])
+    draw = SplitDraw(0, 10, 0.2, ("box_ref", "cam[0:8]"), ("bark_brown_02",), ("l", "r"))
+    assert frames_read(ds, {"draw": draw, "views": "one-per-rig"}) == {"train": 432, "val": 108}
+    assert frames_read(ds, {"draw": replace(draw, materials=None), "views": "one-per-rig"}) == \
+        {"train": 4 * 432, "val": 4 * 108}
+    assert frames_read(ds, {"draw": replace(draw, views=None), "views": "all"}) == {"train": 3 * 432, "val": 3 * 108}
+
+
+def test_steps_carry_selection_and_target(tmp_path):
+    """Every step that reads frames says its selection; every fine-tuning step its target (trunk, tree, all)."""
+    from orchardgen.study import recipe as recipes
+    from orchardgen.study.steps import plan
+
+    rec = recipes.load(ROOT / "studies" / "small.toml")
+    steps = plan(rec, tmp_path / "out")
+    reading = [s for s in steps if s.kind in ("sweep", "fit", "eval", "anchor", "train", "refine")]
+    assert reading and all(isinstance(s.meta["selection"], str) and s.meta["selection"] for s in reading)
+    trains = [s for s in steps if s.kind == "train"]
+    assert {(s.meta["dataset"], s.meta["target"]) for s in trains} == {
+        ("TRUNK", "trunk"), ("TRUNK", "all"), ("SPUR", "tree"), ("SPUR", "all")}
+    for s in trains:
+        assert s.job.config.target == s.meta["target"]
+        assert s.meta["target"] == "all" or s.job.config.box_mode != "none" or s.meta["group"] == "composition" \
+            or s.meta["variant"] == "none"
+    sweeps = [s for s in steps if s.kind == "sweep"]
+    assert {(s.meta["dataset"], s.job.mask) for s in sweeps} == {("TRUNK", "trunk"), ("SPUR", "tree")}
+    refs = [s for s in steps if s.kind == "refine"]
+    assert {(s.meta["dataset"], s.job.config.target) for s in refs} == {("TRUNK", "trunk"), ("SPUR", "tree")}
+    # the recipe's [calibration.select] reaches the sweep's reader; the others read [select]
+    c = rec.selection("calibration")
+    assert all(s.job.scoring.split.camera_sets == (tuple(c.camera_sets) or None) for s in sweeps)
+    assert all(s.job.split.views == (tuple(rec.select.views) or None) for s in refs)
