@@ -18,7 +18,7 @@ def paper_dry(tmp_path_factory):
     trees of one seed), its weights stand-in files: the dry run's output."""
     from click.testing import CliRunner
 
-    from orchardgen.cli import main
+    from orchardgen.cli import cli
 
     tmp = tmp_path_factory.mktemp("paper_dry")
     for label in ("trunk", "spur"):
@@ -31,7 +31,8 @@ def paper_dry(tmp_path_factory):
     text = (ROOT / "studies" / "paper.toml").read_text()
     text = text.replace('"../data/', f'"{tmp}/').replace('"../weights/', f'"{tmp}/w/').replace('"../', f'"{ROOT}/')
     (tmp / "paper.toml").write_text(text)
-    res = CliRunner().invoke(main, ["study", str(tmp / "paper.toml"), "--out", str(tmp / "out"), "--dry-run"])
+    res = CliRunner().invoke(cli, ["study", str(tmp / "paper.toml"), "--out", str(tmp / "out"), "--dry-run"],
+                             prog_name="orchardgen")
     assert res.exit_code == 0, res.output
     assert not (tmp / "out").exists()
     return res.output
@@ -116,3 +117,46 @@ def test_steps_carry_selection_and_target(tmp_path):
     c = rec.selection("calibration")
     assert all(s.job.scoring.split.camera_sets == (tuple(c.camera_sets) or None) for s in sweeps)
     assert all(s.job.split.views == (tuple(rec.select.views) or None) for s in refs)
+
+
+# ---------------------------------------------------------------------- the scale model against the paper's recipe
+
+#: keys the scale model may set where the paper's recipe keeps its configuration files' values (sizes)
+SIZES = {"finetune.epochs", "finetune.patience", "finetune.size", "finetune.batch_size",
+         "finetune.max_steps_per_epoch", "finetune.input_size", "models[0].input_size", "refine.epochs", "refine.size"}
+#: keys whose values differ (paths, weights and the names given to them, the recipe's own name, tree counts)
+PATHS = {"name", "split_trees", "datasets.TRUNK.path", "datasets.SPUR.path", "datasets.TRUNK.recipe",
+         "datasets.SPUR.recipe", "datasets.TRUNK.jobs", "datasets.SPUR.jobs", "models[0].name",
+         "models[0].weights", "models[0].checkpoint_kind", "finetune.init", "refine.input", "refine.dino"}
+#: lists the scale model may shorten (fewer seeds, fewer stereo pairs): a non-empty part of the paper's
+COUNTS = {"seeds", "refine.pairs"}
+
+
+def _flat(doc, prefix=""):
+    out = {}
+    for k, v in doc.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for i, x in enumerate(v):
+                out.update(_flat(x, f"{key}[{x.get('name', i) if 'compositions' in key else i}]."))
+        else:
+            out[key] = v
+    return out
+
+
+def test_small_study_is_the_paper_study_at_small_sizes():
+    import tomllib
+
+    paper, small = (_flat(tomllib.loads((ROOT / "studies" / f"{n}.toml").read_text())) for n in ("paper", "small"))
+    only = (set(paper) ^ set(small)) - SIZES - PATHS
+    assert not only, f"keys in one recipe only: {sorted(only)}"
+    for k in sorted(set(paper) & set(small)):
+        if k in PATHS or k in SIZES:
+            continue
+        if k in COUNTS:
+            assert small[k] and set(small[k]) <= set(paper[k]), k
+        else:
+            assert small[k] == paper[k], (k, small[k], paper[k])
+    assert small["models[0].weights"] == "tiny" and small["refine.dino"] == "tiny"
