@@ -356,3 +356,88 @@ def test_slurm_executor_runs_each_step_as_a_job(ref, tmp_path, cli):
     assert json.loads((out / "tables" / "index.json").read_text())["tables"]
     again = cli("study", recipe, "--out", out)
     assert again.exit_code == 0 and " 0 steps run" in again.output, again.output
+
+
+#: The study's tables and the datasets the paper has their analogues for (TRUNK Tables 2-8, 16; SPUR 9-15).
+PAPER_HALVES = {"calibration": {"TRUNK", "SPUR"}, "calibration_eval": {"TRUNK", "SPUR"},
+                "anchors": {"TRUNK", "SPUR"}, "compositions": {"TRUNK", "SPUR"}, "box_modes": {"TRUNK", "SPUR"},
+                "refiners": {"TRUNK", "SPUR"}, "refiner_inputs": {"TRUNK", "SPUR"},
+                "calib_fusion": {"TRUNK", "SPUR"}, "stereo_pairs": {"SPUR"}, "best_refiners": {"TRUNK"}}
+
+
+def check_halves(out: Path, seeds: int) -> dict:
+    """Every table of PAPER_HALVES has rows for each dataset the paper has it for, each row's RMSE a mean ± std
+    over the ``seeds`` seeds, and the refiner tables rows; the number of rows per table and dataset."""
+    got = {}
+    for name, want in PAPER_HALVES.items():
+        rows = json.loads((out / "tables" / f"{name}.json").read_text())["rows"]
+        assert rows, name
+        by = {}
+        for r in rows:
+            by[r["dataset"]] = by.get(r["dataset"], 0) + 1
+            key = next(k for k in ("rmse", "best") if k in r)
+            assert r[key]["n"] == seeds and r[key]["mean"] is not None and r[key]["std"] is not None, (name, r)
+        assert want <= set(by), (name, by)
+        got[name] = by
+    return got
+
+
+HALVES = f'''
+[select]
+materials = ["bark_brown"]
+views = ["l", "r"]
+
+[[models]]
+name = "rel"
+predictor = "test-relative"
+
+[calibration]
+winsor = "0,100"
+erosion = "0"
+min_gt_std = "0"
+eval_masks = ["trunk"]
+[calibration.select]
+camera_sets = ["box_stereo"]
+
+[anchor]
+[anchor.select]
+camera_sets = ["box_stereo"]
+
+[finetune]
+datasets = ["TRUNK", "SPUR"]
+config = "{ROOT / 'configs' / 'train_default.toml'}"
+box_modes = ["anchor"]
+masking = ["target", "none"]
+epochs = 1
+size = 28
+batch_size = 2
+max_steps_per_epoch = 1
+input_size = 28
+predict = "none"
+[[finetune.compositions]]
+name = "boxes"
+camera_sets = ["box_stereo"]
+
+[refine]
+datasets = ["TRUNK", "SPUR"]
+epochs = 1
+size = "32x24"
+'''
+
+
+def test_study_tables_have_both_halves(ref, tmp_path, cli):
+    """TRUNK and SPUR rows in every table the paper has for both (the "No mask" runs among the compositions),
+    mean ± std over the seeds, and the refiner tables made: what the scale model (make study) shows too."""
+    recipe = _recipe(tmp_path, ref, HALVES, name="halves")
+    spur = f'path = "{ref}"\n[datasets.SPUR]'
+    recipe.write_text(recipe.read_text().replace(spur, spur + '\ntarget = "tree"'))
+    out = tmp_path / "study"
+    res = cli("study", recipe, "--out", out)
+    assert res.exit_code == 0, res.output
+    got = check_halves(out, 2)
+    comps = json.loads((out / "tables" / "compositions.json").read_text())["rows"]
+    assert sorted((r["dataset"], r["variant"]) for r in comps) == [
+        ("SPUR", "boxes"), ("SPUR", "boxes_all"), ("TRUNK", "boxes"), ("TRUNK", "boxes_all")]
+    assert got["box_modes"] == {"TRUNK": 1, "SPUR": 1}
+    cfg = json.loads((out / "finetune" / "SPUR" / "composition_boxes_all" / "s0" / "run_config.json").read_text())
+    assert '"target": "all"' in json.dumps(cfg) and '"rig_views": ["l", "r"]' in json.dumps(cfg)
