@@ -36,17 +36,20 @@ def refused(path, out, needle, **kw):
     assert not out.exists()
 
 
+_ANCHOR = 'box_depth = "gt"\n[anchor.select]\nmaterials = ["bark_brown_02"]\ncamera_sets = ["box_cam"]'
+
+
 @pytest.mark.parametrize("edit, needle", [
-    (('box_depth = "gt"', 'box_depth = "gt"\n[anchor.select]\ncamera_sets = ["nope"]'),
-     "anchor.select.camera_sets: 'nope' is not a camera set of dataset TRUNK (it has: arc, box, stereo)"),
-    (('box_depth = "gt"', 'box_depth = "gt"\n[anchor.select]\nmaterials = ["oak"]'),
-     "anchor.select.materials: 'oak' is not a material of dataset TRUNK (it has: bark_brown)"),
-    (('camera_sets = ["arc", "stereo"]', 'camera_sets = ["arcs", "stereo"]'),
-     "finetune.compositions.cam_only.camera_sets: 'arcs' is not a camera set"),
-    (('predictor = "test-relative"', 'predictor = "nope"'), "models.rel.predictor: 'nope' is not a predictor"),
+    ((_ANCHOR, _ANCHOR.replace('["box_cam"]', '["nope"]')),
+     "anchor.select.camera_sets: 'nope' is not a camera set of dataset TRUNK (it has: box_cam, box_ref, cam)"),
+    ((_ANCHOR, _ANCHOR.replace('["bark_brown_02"]', '["oak"]')),
+     "anchor.select.materials: 'oak' is not a material of dataset TRUNK (it has: bark_brown_02)"),
+    (('camera_sets = ["box_ref", "cam[0:8]"]', 'camera_sets = ["box_ref", "cams[0:8]"]'),
+     "finetune.compositions.cam_only.camera_sets: 'cams' is not a camera set"),
+    (('weights = "tiny"', 'predictor = "nope"'), "models.tiny.predictor: 'nope' is not a predictor"),
     (('weights = "tiny"', 'weights = "no_such_dir"'), "models.tiny.weights: no_such_dir: no such file or directory"),
-    (('size = "64x48"', 'size = "64x48"\nconfig = "nope.toml"'), "refine.config: nope.toml: no such file"),
-    (('models = ["cnn"]', 'models = ["dino"]\ndino = "no_dinov2"'), "refine.dino: no_dinov2: no such file"),
+    ((f'"{ROOT}/configs/paper/refine.toml"', '"nope.toml"'), "refine.config: nope.toml: no such file"),
+    (('dino = "tiny"', 'dino = "no_dinov2"'), "refine.dino: no_dinov2: no such file"),
     (('recipe = "/', 'recipe = "gone.toml"\n# "/'), "datasets.TRUNK.recipe: gone.toml: no such file"),
 ])
 def test_recipe_paths_predictors_and_camera_sets(recipe, tmp_path, edit, needle):
@@ -78,7 +81,7 @@ def test_out_must_not_be_hold_or_lie_inside_an_input_dataset(recipe, tmp_path):
 
 
 def test_the_cli_refuses_before_writing(recipe, tmp_path, cli):
-    res = cli("study", recipe(('predictor = "test-relative"', 'predictor = "nope"')), "--out", tmp_path / "out")
-    assert res.exit_code == 2 and "models.rel.predictor" in res.stderr and not (tmp_path / "out").exists()
+    res = cli("study", recipe(('weights = "tiny"', 'predictor = "nope"')), "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "models.tiny.predictor" in res.stderr and not (tmp_path / "out").exists()
     res = cli("study", recipe(), "--out", tmp_path / "out", "--seeds", "0,0")
     assert res.exit_code == 2 and "--seeds" in res.stderr and not (tmp_path / "out").exists()
