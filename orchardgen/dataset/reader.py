@@ -137,7 +137,7 @@ class Dataset:
         """The rows of a shard that a selected entry keeps (None: all)."""
         from orchardgen.dataset import select as sel
 
-        if entry.get("shots") is None and entry.get("views", "all") == "all" and not entry.get("view_names"):
+        if not sel.partial(entry):
             return None
         t = self._table(entry, ["shot", "view"])
         return sel.row_mask(entry, np.asarray(t.column("shot").to_pylist(), np.int64),

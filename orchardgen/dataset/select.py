@@ -131,6 +131,12 @@ def rig_view(seed: int, tree_id: str, camera_set: str, shot: int, views: list[st
     return views[int(rng.integers(len(views)))]
 
 
+def partial(entry: dict) -> bool:
+    """Whether an entry of :meth:`Dataset.select <orchardgen.dataset.reader.Dataset.select>` keeps only some
+    rows of its shard (camera positions, one view per rig, named views)."""
+    return entry.get("shots") is not None or entry.get("views", "all") != "all" or bool(entry.get("view_names"))
+
+
 def row_mask(entry: dict, shots: np.ndarray, views: np.ndarray) -> np.ndarray | None:
     """Which rows of a shard (its ``shot`` and ``view`` columns, in file order) an entry of
     :meth:`Dataset.select <orchardgen.dataset.reader.Dataset.select>` keeps (None: every row)."""

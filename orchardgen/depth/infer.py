@@ -49,8 +49,11 @@ def run_frames(data, name, p, split, per_frame, extra: dict, split_draw: dict | 
     from orchardgen.depth.predictions import Writer
 
     ds = dataset.open(data)
-    if any(v is not None for v in (split_draw or {}).values()):  # a re-drawn split
-        by_split, draw = split_entries(data, (split,) if split else ("train", "val"), split_draw)
+    if any(v is not None for v in (split_draw or {}).values()):  # a re-drawn split or a frame selection
+        from orchardgen.dataset.select import seeded
+
+        every = ("train", "val") if seeded(split_draw) else tuple(ds.splits)
+        by_split, draw = split_entries(data, (split,) if split else every, split_draw)
         entries, extra = [e for es in by_split.values() for e in es], {**extra, "split_draw": draw}
     else:
         entries = ds.select(split=split)

@@ -53,7 +53,9 @@ class Coverage:
 
 def _kept(ds, entry: dict) -> set | None:
     """The frame ids an entry of ``Dataset.select`` keeps of its shard (camera positions, views); None: all."""
-    if entry.get("shots") is None and entry.get("views", "all") == "all":
+    from orchardgen.dataset.select import partial
+
+    if not partial(entry):
         return None
     return {r["frame_id"] for r in ds.rows(entry, columns=["frame_id"], decode=False)}
 
@@ -65,7 +67,9 @@ def coverage(pred_set, entries: Iterable[dict], ds=None) -> Coverage:
     for entry in entries:
         total += entry["rows"]
         ids = pred_set.frame_ids(entry["task_id"])
-        if entry.get("shots") is not None or entry.get("views", "all") != "all":
+        from orchardgen.dataset.select import partial
+
+        if partial(entry):
             from orchardgen import dataset
 
             ds = ds or dataset.open(pred_set.dir.parent.parent)

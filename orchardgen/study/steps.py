@@ -55,6 +55,20 @@ def _frames(data_dir: Path) -> int | None:
         return None
 
 
+def cover(sels) -> SplitDraw:
+    """The frames that every selection of ``sels`` keeps (their materials, camera sets and views together;
+    any selection of all frames: all): what a prediction set must hold for the steps that read it."""
+    sels = list(sels)
+    if not sels:
+        return SplitDraw()
+
+    def together(key):
+        lists = [getattr(x, key) for x in sels]
+        return None if any(not v for v in lists) else tuple(dict.fromkeys(v for vs in lists for v in vs))
+
+    return SplitDraw(camera_sets=together("camera_sets"), materials=together("materials"), views=together("views"))
+
+
 def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
     """Every step of the study, dependencies first."""
     out = Path(out).resolve()
@@ -112,11 +126,18 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
         need_pred |= set(a.datasets)
     if rec.refine.enabled:
         need_pred |= set(rec.refine.datasets)
+    rf_model_sources = rec.refine.enabled and any(src in ("raw", "calibrated") for src in rec.refine.sources)
     for label in rec.datasets:
         if label not in need_pred:
             continue
         d, ds = data[label], str(data[label])
         n = fcount(label)
+        # the model predicts the frames its readers select: calibration, anchors, refiners from its maps
+        readers = [sel for sel, on in ((sel_c, c.enabled and label in c.datasets),
+                                       (sel_a, a.enabled and label in a.datasets),
+                                       (rec.selection("refine"), rf_model_sources and label in rec.refine.datasets))
+                   if on]
+        pdraw = cover(readers)
         for m in rec.models:
             pid = f"predict:{label}:{m.name}"
             pset = str(d / "predictions" / m.name / "predictions.json")
@@ -126,12 +147,12 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                          [pset], [first[label]], cost_s=0.05 * n, meta=meta))
             else:
                 if m.predictor is not None:
-                    job = PredictJob(ds, m.name, predictor=m.predictor)
+                    job = PredictJob(ds, m.name, predictor=m.predictor, split_draw=pdraw)
                 elif m.weights == "tiny":
-                    job = PredictJob(ds, m.name, predictor="da2-tiny", input_size=m.input_size)
+                    job = PredictJob(ds, m.name, predictor="da2-tiny", input_size=m.input_size, split_draw=pdraw)
                 else:
                     job = PredictJob(ds, m.name, weights=rec.path(m.weights), input_size=m.input_size,
-                                     checkpoint_kind=m.checkpoint_kind)
+                                     checkpoint_kind=m.checkpoint_kind, split_draw=pdraw)
                 per = 0.01 if m.predictor else 0.5 * (m.input_size / 518) ** 2 + 0.2
                 add(Step(pid, "predict", job, [pset], [first[label]], cost_s=per * n, meta=meta))
             calibrated = c.enabled and label in c.datasets
@@ -208,10 +229,12 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                 predict = "all" if vname in rec.refine.ft_variants() else ft.predict
                 if predict == "none":
                     continue
-                # predict="all": every frame, since the seed's validation trees are not the manifest's; eval then
-                # scores the seed's own validation frames
+                # predict="all": every frame of the run's selection and, for a refiners' source, theirs (the
+                # seed's validation trees are not the manifest's); eval scores the seed's validation frames
                 job = PredictJob(ds, name, run_dir=str(run), input_size=ft.input_size,
-                                 **({"split": "val", "split_draw": draw(seed, sel)} if predict == "val" else {}))
+                                 **({"split": "val", "split_draw": draw(seed, sel)} if predict == "val" else
+                                    {"split_draw": cover([sel] + ([rec.selection("refine")]
+                                                                  if vname in rec.refine.ft_variants() else []))}))
                 pid = f"ft_predict:{label}:{group}_{vname}:s{seed}"
                 add(Step(pid, "ft_predict", job, [str(d / "predictions" / name / "predictions.json")], [tid],
                          cost_s=0.3 * n, meta={**meta, "set": name}))
