@@ -142,9 +142,10 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
             pid = f"predict:{label}:{m.name}"
             pset = str(d / "predictions" / m.name / "predictions.json")
             meta = {"dataset": label, "model": m.name}
+            pmeta = {**meta, "selection": pdraw.selection()}  # what it predicts (the steps below: their own)
             if m.imported is not None:
                 add(Step(pid, "import", jobs.ImportJob(ds, m.name, rec.path(m.imported), m.pattern, m.kind, m.scale),
-                         [pset], [first[label]], cost_s=0.05 * n, meta=meta))
+                         [pset], [first[label]], cost_s=0.05 * n, meta={**meta, "selection": "all frames"}))
             else:
                 if m.predictor is not None:
                     job = PredictJob(ds, m.name, predictor=m.predictor, split_draw=pdraw)
@@ -154,7 +155,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                     job = PredictJob(ds, m.name, weights=rec.path(m.weights), input_size=m.input_size,
                                      checkpoint_kind=m.checkpoint_kind, split_draw=pdraw)
                 per = 0.01 if m.predictor else 0.5 * (m.input_size / 518) ** 2 + 0.2
-                add(Step(pid, "predict", job, [pset], [first[label]], cost_s=per * n, meta=meta))
+                add(Step(pid, "predict", job, [pset], [first[label]], cost_s=per * n, meta=pmeta))
             calibrated = c.enabled and label in c.datasets
             anchored = a.enabled and label in a.datasets
             if not (calibrated or anchored):
