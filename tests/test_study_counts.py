@@ -123,7 +123,8 @@ def test_steps_carry_selection_and_target(tmp_path):
 
 #: keys the scale model may set where the paper's recipe keeps its configuration files' values (sizes)
 SIZES = {"finetune.epochs", "finetune.patience", "finetune.size", "finetune.batch_size",
-         "finetune.max_steps_per_epoch", "finetune.input_size", "models[0].input_size", "refine.epochs", "refine.size"}
+         "finetune.max_steps_per_epoch", "finetune.input_size", "models[0].input_size", "refine.epochs", "refine.size",
+         "refine.base", "refine.levels"}
 #: keys whose values differ (paths, weights and the names given to them, the recipe's own name, tree counts)
 PATHS = {"name", "split_trees", "datasets.TRUNK.path", "datasets.SPUR.path", "datasets.TRUNK.recipe",
          "datasets.SPUR.recipe", "datasets.TRUNK.jobs", "datasets.SPUR.jobs", "models[0].name",

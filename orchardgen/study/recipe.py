@@ -166,6 +166,8 @@ class Refine:
                              " predicts every frame)")
     epochs: int | None = opt(None, lo=1)
     size: str | None = opt(None)
+    base: int | None = opt(None, lo=1, hi=1024, doc="channels of the first U-Net level (default: the config's)")
+    levels: int | None = opt(None, lo=1, hi=8, doc="U-Net levels (default: the config's)")
     dino: str | None = opt(None)
     target: str | None = opt(None, choices=("trunk", "tree", "spur"), doc="default: the dataset's target")
     select: Select | None = opt(None, doc="the frames the refiners train and score on (default: the recipe's"

@@ -275,7 +275,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
                     run = out / "refine" / label / cname / f"s{seed}"
                     cfg = learners.refiner_config(config, src, {
                         "model": model, "inputs": inputs, "pairs": pairs, "fusion": fusion, "seed": seed,
-                        "epochs": rf.epochs, "size": rf.size, "dino": dino,
+                        "epochs": rf.epochs, "size": rf.size, "base": rf.base, "levels": rf.levels, "dino": dino,
                         "target": rf.target or rec.datasets[label].target})
                     meta = {"dataset": label, "config": cname, "model": model, "inputs": inputs, "pairs": pairs,
                             "fusion": fusion, "seed": seed, "source": source, "input_set": src, "run": str(run),
