@@ -441,3 +441,19 @@ def test_study_tables_have_both_halves(ref, tmp_path, cli):
     assert got["box_modes"] == {"TRUNK": 1, "SPUR": 1}
     cfg = json.loads((out / "finetune" / "SPUR" / "composition_boxes_all" / "s0" / "run_config.json").read_text())
     assert '"target": "all"' in json.dumps(cfg) and '"rig_views": ["l", "r"]' in json.dumps(cfg)
+
+
+def test_a_changed_learner_step_starts_again(tmp_path):
+    """A refiner or fine-tuning run left with latest/ is resumed only by the step that started it."""
+    from orchardgen.study import runner
+    from orchardgen.study.steps import Step
+
+    run = tmp_path / "run"
+    step = Step("refine:T:x:s0", "refine", None, [str(run / "summary.json")], resume=str(run), hash="a" * 64)
+    (run / "latest").mkdir(parents=True)
+    (run / runner.STARTED).write_text("a" * 64 + "\n")
+    assert runner._clean(step) is True and (run / "latest").is_dir()
+    (run / runner.STARTED).write_text("b" * 64 + "\n")  # started by the step before the recipe changed
+    assert runner._clean(step) is False and not run.exists()
+    (run / "latest").mkdir(parents=True)  # a run without the record: resumed, as before
+    assert runner._clean(step) is True

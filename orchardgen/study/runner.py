@@ -74,10 +74,20 @@ def call(step: Step, resume: bool, fresh: bool) -> None:
         raise SystemExit(p.exitcode if p.exitcode and p.exitcode > 0 else 1)
 
 
+#: In a learner's run folder: the hash of the step that started the run (a changed step starts it again).
+STARTED = ".study_step"
+
+
 def _clean(step: Step) -> bool:
-    """Remove a step's partial outputs; True when it should resume instead."""
+    """Remove a step's partial outputs; True when it should resume instead (a ``latest/`` checkpoint of a run
+    this very step started: a run of a changed configuration is removed, not resumed)."""
     if step.resume and (Path(step.resume) / "latest").exists():
-        return True
+        try:
+            same = (Path(step.resume) / STARTED).read_text().strip() == step.hash
+        except OSError:  # a run started without the record: resumed, as before it was kept
+            same = True
+        if same:
+            return True
     for o in step.outputs:
         p = Path(o)
         if step.kind in ("predict", "import", "apply", "ft_predict", "rf_predict"):
@@ -129,6 +139,8 @@ def run_step(out, step: Step, *, recipe=None, steps=None, fresh: bool = False) -
         write_all(out, recipe, steps)
     else:
         resume = _clean(step)
+        if step.resume and not resume:
+            atomic.write_text(Path(step.resume) / STARTED, step.hash + "\n")
         log.info("study: %s: %s%s", step.id, step.describe(), " (resumed)" if resume else "")
         try:
             call(step, resume, fresh or step.fresh)
