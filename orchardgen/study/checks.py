@@ -80,7 +80,8 @@ def _check_materials(rec, labels, materials, key: str) -> None:
         have = _have(rec, label)[1]
         for m in materials:
             if m not in have:
-                raise InputError(f"{key}: {m!r} is not a material of dataset {label} (it has: {', '.join(sorted(have))})")
+                raise InputError(f"{key}: {m!r} is not a material of dataset {label}"
+                                 f" (it has: {', '.join(sorted(have))})")
 
 
 def _check_selection(rec, labels, sel, key: str) -> None:
