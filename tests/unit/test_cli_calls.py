@@ -22,9 +22,55 @@ def _literal(node):
     return None
 
 
+def _loop_values(tree) -> dict[str, set[str]]:
+    """Names bound by ``for NAME in ("a", "b")`` to string literals only: the verbs a loop tries in turn."""
+    out: dict[str, set[str]] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.For, ast.comprehension)) and isinstance(node.target, ast.Name) \
+                and isinstance(node.iter, (ast.Tuple, ast.List)):
+            values = [_literal(e) for e in node.iter.elts]
+            if values and None not in values:
+                out.setdefault(node.target.id, set()).update(values)
+    return out
+
+
 def _calls(path: Path):
-    """(line, [leading string literals]) of each call of a CALLERS function in ``path``."""
+    """(line, [leading string literals], [literal options]) of each call of a CALLERS function in ``path``; a
+    loop variable over string literals stands for each of its values, any other variable for None."""
     tree = ast.parse(path.read_text(), str(path))
+    seen = set()
+    scopes = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+    for scope in sorted(scopes, key=lambda n: n.end_lineno - n.lineno):  # innermost function first
+        loops = _loop_values(scope)
+        for line, words, options in _raw_calls(scope):
+            if line not in seen:
+                seen.add(line)
+                yield from _expand(line, words, options, loops)
+    for line, words, options in _raw_calls(tree):  # calls outside any function
+        if line not in seen:
+            seen.add(line)
+            yield from _expand(line, words, options, {})
+
+
+def _expand(line, words, options, loops):
+    """The last of ``words`` may be a variable (:class:`_Var`): a loop variable over literals stands for each of
+    its values, anything else for None."""
+    *head, last = words
+    if not isinstance(last, _Var):
+        yield line, words, options
+        return
+    for v in sorted(loops.get(last.name, ())) or [None]:
+        yield line, head + [v], options
+
+
+class _Var:
+    """An argument that is not a string literal (``name``: the variable's, where it is one)."""
+
+    def __init__(self, name=None):
+        self.name = name
+
+
+def _raw_calls(tree):
     for node in ast.walk(tree):
         if not isinstance(node, ast.Call):
             continue
@@ -35,15 +81,15 @@ def _calls(path: Path):
         words = []
         for a in node.args:
             s = _literal(a)
-            if s is None:
-                words.append(None)  # a command chosen at run time: the scan checks what comes before it
+            if s is None:  # a loop variable's name, or another value chosen at run time
+                words.append(_Var(a.id if isinstance(a, ast.Name) else None))
                 break
             words.append(s)
         literals = [s for s in map(_literal, node.args) if s is not None]
         if "--" in literals:  # what follows `--` is another command line (cluster submit -- COMMAND)
             literals = literals[:literals.index("--")]
-        if words and words[0] is not None:
-            yield node.lineno, words, [s for s in literals if s.startswith("--")]
+        if words and isinstance(words[0], str) and _literal(node.args[0]) is not None:
+            yield (node.lineno, node.col_offset), words, [s for s in literals if s.startswith("--")]
 
 
 def resolve(words: list[str], options: list[str]) -> str | None:
@@ -51,8 +97,8 @@ def resolve(words: list[str], options: list[str]) -> str | None:
     what is wrong."""
     cmd, path = ROOT_GROUP, []
     for w in words:
-        if w is None and isinstance(cmd, click.Group):
-            return None  # the verb is a variable
+        if w is None and isinstance(cmd, click.Group) and path:
+            return f"`orchardgen {' '.join(path)}` is a group: its verb is not a literal or a loop over literals"
         if w is None or not isinstance(cmd, click.Group) or w.startswith("-"):
             break
         sub = cmd.get_command(None, w)
@@ -78,7 +124,7 @@ def test_every_command_line_in_the_code_names_a_real_command_and_its_options():
             seen += 1
             why = resolve(words, options)
             if why:
-                bad.append(f"{path.relative_to(REPO)}:{line}: {why}")
+                bad.append(f"{path.relative_to(REPO)}:{line[0]}: {why}")
     assert seen > 100  # the tests call the CLI in hundreds of places: the scan finds them
     assert not bad, "\n".join(bad)
 
@@ -89,3 +135,4 @@ def test_the_checker_finds_an_old_command_and_a_stale_option():
     assert "no such command" in resolve(["dataset", "sensors"], [])
     assert "has no option --data" in resolve(["dataset", "info"], ["--data"])
     assert "is a group" in resolve(["dataset"], ["--out"])
+    assert "is a group" in resolve(["study", None], ["--out"])  # cli("study", recipe, ...): no verb

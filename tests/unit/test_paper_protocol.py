@@ -258,9 +258,9 @@ def test_train_config_split_keys():
     from orchardgen.train.data import frame_options
 
     assert frame_options(c) == {"views": "all", "view_seed": 0, "materials": None, "all_mask": False,
-                                "split_seed": 3, "split_trees": 10, "val_fraction": 0.2}
-    assert frame_options(replace(cfg, target="all", materials=["bark_brown_02"])) == {
-        "views": "all", "view_seed": 0, "materials": ["bark_brown_02"], "all_mask": True}
+                                "rig_views": None, "split_seed": 3, "split_trees": 10, "val_fraction": 0.2}
+    assert frame_options(replace(cfg, target="all", materials=["bark_brown_02"], rig_views=["l", "r"])) == {
+        "views": "all", "view_seed": 0, "materials": ["bark_brown_02"], "all_mask": True, "rig_views": ["l", "r"]}
     for args, fragment in (((None, 10, None), "--split-trees: only with --split-seed"),
                            ((1, None, 1.0), "--val-fraction: must be < 1"), ((-1, None, None), "--split-seed")):
         with pytest.raises(InputError, match=fragment):
