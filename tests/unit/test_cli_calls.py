@@ -1,5 +1,5 @@
 """Every command line the repository's Python spells out names a command that exists, with options that command
-has: the calls of the tests (``run_process(...)``, ``cli(...)``), the benches and the tools are read as source
+has: the calls of the tests (``run_process(...)``, ``cli(...)``, ``CliRunner().invoke(cli, [...])``), the benches and the tools are read as source
 (no process, nothing run), so a renamed command or option cannot linger in a test that seldom runs."""
 
 import ast
@@ -76,19 +76,22 @@ def _raw_calls(tree):
             continue
         f = node.func
         name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else None
-        if name not in CALLERS or not node.args:
+        args = node.args
+        if name == "invoke" and len(args) >= 2 and isinstance(args[1], (ast.List, ast.Tuple)):
+            args = args[1].elts  # CliRunner().invoke(cli, [...])
+        elif name not in CALLERS or not args:
             continue
         words = []
-        for a in node.args:
+        for a in args:
             s = _literal(a)
             if s is None:  # a loop variable's name, or another value chosen at run time
                 words.append(_Var(a.id if isinstance(a, ast.Name) else None))
                 break
             words.append(s)
-        literals = [s for s in map(_literal, node.args) if s is not None]
+        literals = [s for s in map(_literal, args) if s is not None]
         if "--" in literals:  # what follows `--` is another command line (cluster submit -- COMMAND)
             literals = literals[:literals.index("--")]
-        if words and isinstance(words[0], str) and _literal(node.args[0]) is not None:
+        if words and isinstance(words[0], str) and _literal(args[0]) is not None:
             yield (node.lineno, node.col_offset), words, [s for s in literals if s.startswith("--")]
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from orchardgen.dataset import plan as plans
 from orchardgen.dataset import recipe as drecipes
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def paper_dry(tmp_path_factory):
     text = (ROOT / "studies" / "paper.toml").read_text()
     text = text.replace('"../data/', f'"{tmp}/').replace('"../weights/', f'"{tmp}/w/').replace('"../', f'"{ROOT}/')
     (tmp / "paper.toml").write_text(text)
-    res = CliRunner().invoke(cli, ["study", str(tmp / "paper.toml"), "--out", str(tmp / "out"), "--dry-run"],
+    res = CliRunner().invoke(cli, ["study", "run", str(tmp / "paper.toml"), "--out", str(tmp / "out"), "--dry-run"],
                              prog_name="orchardgen")
     assert res.exit_code == 0, res.output
     assert not (tmp / "out").exists()
