@@ -5,6 +5,7 @@ kill-and-resume, SLURM): a test gets the marker of its folder; `blender` goes to
 test that takes a fixture that renders (RENDERING); the `slow` and `slurm` markers stay where the tests set them."""
 
 import logging
+import sys
 
 import pytest
 from click.testing import CliRunner
@@ -35,6 +36,21 @@ def _orchardgen_logger_as_it_was():
     yield
     log.propagate, log.handlers[:] = saved[0], saved[2]
     log.setLevel(saved[1])
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread while a test runs (where torch is loaded): tensors in tests are tiny, and on a shared 2-core
+    machine several threads spin against each other (a test took 4 s with one thread, 255 s with two). Every unit
+    test has it; a render or e2e file that trains in-process asks for it (``pytest.mark.usefixtures``)."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ Here: the tests of it that run the CLI or other programs in processes; the rest 
 import pytest
 
 torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 from tests.helpers import ROOT, run_process  # noqa: E402
 
@@ -25,14 +26,6 @@ W, H = 64, 48
 
 # ---------------------------------------------------------------------- rendered sequences
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread is many times faster than several on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_help_does_not_import_torch():

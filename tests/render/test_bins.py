@@ -12,19 +12,13 @@ import pytest
 from orchardgen.learn.logs import read_epochs  # noqa: E402
 
 torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 from tests.helpers import DATA, ROOT, run_process  # noqa: E402
 
 
 ONE_THREAD = {"OMP_NUM_THREADS": "1"}  # these small models run several times faster on one thread of a busy CPU
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.slow

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 from orchardgen.selfsup import warp  # noqa: E402
 from orchardgen.selfsup.config import SelfsupConfig  # noqa: E402
@@ -34,14 +35,6 @@ def _t(a):
 
 # ---------------------------------------------------------------------- rendered sequences
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread is many times faster than several on a shared CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_rendered_sequence_gt_depth_and_poses_explain_the_tree(seq):

@@ -12,13 +12,6 @@ from orchardgen.errors import InputError  # noqa: E402
 from tests.helpers import ROOT  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _n(m) -> int:
     return sum(p.numel() for p in m.parameters())
