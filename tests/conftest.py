@@ -33,6 +33,9 @@ def _orchardgen_logger_as_it_was():
     terminal and turns its propagation off; every test gets it back as it was, so caplog sees later records."""
     log = logging.getLogger("orchardgen")
     saved = (log.propagate, log.level, list(log.handlers))
+    # and it starts from the default: a module or session fixture that ran the CLI in-process may have set it up
+    log.propagate, log.handlers[:] = True, []
+    log.setLevel(logging.NOTSET)
     yield
     log.propagate, log.handlers[:] = saved[0], saved[2]
     log.setLevel(saved[1])

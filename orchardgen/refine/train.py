@@ -306,8 +306,9 @@ def load_run(run_dir, device: str = "cpu"):
 
 
 def _device_of(model) -> torch.device:
-    """Where ``model``'s parameters are."""
-    return next(model.parameters()).device
+    """Where ``model``'s parameters are (the CPU for a model without any)."""
+    p = next(model.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
 
 
 def predict(run_dir, data_dir, name: str, split: str | None = None, score_at: str | None = None,

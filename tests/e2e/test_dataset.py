@@ -43,7 +43,7 @@ def test_layout_manifest_and_validate(ref):
     assert man["totals"]["frames"] == 12 and man["totals"]["shards"] == 6
     assert sorted(man["splits"]) == ["train", "val"]
     assert sum(len(v) for v in man["splits"].values()) == 3
-    # the shared dataset also holds other tests' prediction sets (DATA/predictions/NAME/*.parquet)
+    # every Parquet file of the dataset is a shard (the shared dataset also holds other tests' prediction sets)
     parquet = sorted(p.relative_to(ref) for p in ref.rglob("*.parquet") if p.relative_to(ref).parts[0] != "predictions")
     assert all(p.parts[0] == "shards" for p in parquet) and len(parquet) == 6
     for s in man["shards"]:
@@ -73,7 +73,7 @@ def test_status(ref):
 
 
 def test_shard_columns_and_plain_readers(ref):
-    path = next(ref.rglob("*box_stereo.parquet"))
+    path = next((ref / "shards").rglob("*box_stereo.parquet"))  # not another test's prediction set
     t = pq.read_table(path)
     for col in ("frame_id", "tree_id", "split", "material", "camera_set", "shot", "view", "group_id", "width",
                 "height", "rgb_png", "depth", "labels_png", "K", "cam2world", "tree_to_world", "box_present",
@@ -88,7 +88,7 @@ def test_shard_columns_and_plain_readers(ref):
     assert len(df) == 2 and set(df["view"]) == {"l", "r"}
     import datasets
 
-    hf = datasets.load_dataset("parquet", data_files=[str(p) for p in sorted(ref.rglob("*.parquet"))],
+    hf = datasets.load_dataset("parquet", data_files=[str(p) for p in sorted((ref / "shards").rglob("*.parquet"))],
                                split="train", cache_dir=str(ref.parent / "hf-cache"))
     assert len(hf) == 12
     row = hf[0]
@@ -177,7 +177,7 @@ def _copy(ref, tmp_path):
 
 def test_flipped_byte_fails_validation_naming_the_shard(ref, tmp_path):
     out = _copy(ref, tmp_path)
-    shard = sorted(out.rglob("*.parquet"))[0]
+    shard = sorted((out / "shards").rglob("*.parquet"))[0]  # a shard, not a prediction set's file
     data = bytearray(shard.read_bytes())
     data[len(data) // 2] ^= 0x40
     shard.write_bytes(bytes(data))

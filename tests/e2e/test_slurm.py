@@ -146,7 +146,8 @@ def test_a_preempted_task_ends_its_frame_is_requeued_and_resumes(slurm_cluster, 
     kept = frames_in_work(out)
     assert 3 <= kept < 80
     wait_until("the node to release the stopped run", lambda: sh("sinfo", "-h", "-o", "%T").stdout.strip() == "idle")
-    sh("scontrol", "update", f"JobId={job}", "StartTime=now")  # a requeued job otherwise waits about 2 minutes
+    # it starts again by itself once its old credential expires (cred_expire = 10 s): starting it by hand
+    # sooner makes slurmd refuse it ("Job credential revoked")
     wait_until("the finalize job", lambda: (out / "dataset.json").is_file() and not live(out), timeout=300)
     side = json.loads(next((out / "sidecars").rglob("*.json")).read_text())
     assert side["frames_rendered_now"] <= 80 - kept + 1  # resumed: the kept frames were not rendered again

@@ -51,7 +51,8 @@ def test_submitted_training_is_preempted_requeued_and_resumes(slurm_cluster, slu
     assert "SIGTERM" in log and "requeued" in log, log[-2000:]
     stopped_at = json.loads((run / "latest" / "train_state.json").read_text())["step"]
     wait_until("the node to release the stopped run", lambda: sh("sinfo", "-h", "-o", "%T").stdout.strip() == "idle")
-    sh("scontrol", "update", f"JobId={job}", "StartTime=now")
+    # it starts again by itself once its old credential expires (cred_expire = 10 s): starting it by hand
+    # sooner makes slurmd refuse it ("Job credential revoked")
     wait_until("the job's end", lambda: fields(job).get("JobState") in ("COMPLETED", "FAILED", None), timeout=300)
     f = fields(job)
     log = (run / f"slurm-{job}.out").read_text()

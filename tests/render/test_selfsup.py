@@ -142,7 +142,7 @@ def test_cli_errors_are_one_line(seq, tmp_path, cli):
     res = cli("selfsup", "train", seq, "--out", tmp_path / "r", "--size", "60x48")
     assert res.exit_code == 2 and "--size" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = cli("selfsup", "train", seq, "--out", tmp_path / "r", "--camera-set", "nope")
-    assert res.exit_code == 2 and "no sequences" in res.stderr
+    assert res.exit_code == 2 and "camera_set: 'nope' matches nothing" in res.stderr and "walk" in res.stderr
     res = cli("selfsup", "predict", seq, "--run", tmp_path / "none", "--name", "x")
     assert res.exit_code == 2 and "not a selfsup run" in res.stderr
 
