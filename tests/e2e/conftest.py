@@ -7,10 +7,10 @@ routes must reproduce. ``inputs``: the refiners' input prediction set on the ses
 import os
 import shutil
 
-import numpy as np
 import pytest
 
 from tests.helpers.slurm import LONG, RECIPE, build_local
+from tests.helpers.stereo import noisy_metric_set
 from tools import slurm_local
 
 
@@ -47,16 +47,21 @@ def long_ref(tmp_path_factory):
 @pytest.fixture(scope="module")
 def inputs(ref):
     """A noisy, biased metric input set (``refine_resume_in``) for every frame of the tiny dataset."""
-    from orchardgen import dataset
-    from orchardgen.depth.predictions import Writer
-
-    name = "refine_resume_in"
-    ds = dataset.open(ref)
-    rng = np.random.default_rng(0)
-    with Writer(ref, name, "metric", {"test": True}) as w:
-        for e in ds.shards:
-            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
-                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
-        w.finish([], [])
+    name = noisy_metric_set(ref, "refine_resume_in")
     yield name
     shutil.rmtree(ref / "predictions" / name, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cli_module():
+    """The CLI in this process, with one torch thread (as the subprocesses), restored afterwards."""
+    from click.testing import CliRunner
+
+    from orchardgen.cli import cli as group
+
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    runner = CliRunner()
+    yield lambda *args: runner.invoke(group, [str(a) for a in args], catch_exceptions=False)
+    torch.set_num_threads(threads)

@@ -39,20 +39,6 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # the same numeri
 
 
 @pytest.fixture(scope="module")
-def cli_module():
-    """The CLI in this process, with one torch thread (as the subprocesses), restored afterwards."""
-    from click.testing import CliRunner
-
-    from orchardgen.cli import cli as group
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    runner = CliRunner()
-    yield lambda *args: runner.invoke(group, [str(a) for a in args], catch_exceptions=False)
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
 def setup(ref, inputs, tmp_path_factory, cli_module):
     d = tmp_path_factory.mktemp("refine_resume")
     cfg = d / "refine.toml"

@@ -48,20 +48,6 @@ def setup(ref, tmp_path_factory, cli_module):
     return cfg, base
 
 
-@pytest.fixture(scope="module")
-def cli_module():
-    """The CLI in this process, with one torch thread (as the subprocesses), restored afterwards."""
-    from click.testing import CliRunner
-
-    from orchardgen.cli import cli as group
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    runner = CliRunner()
-    yield lambda *args: runner.invoke(group, [str(a) for a in args], catch_exceptions=False)
-    torch.set_num_threads(threads)
-
-
 def start(ref, cfg, out, *extra):
     return subprocess.Popen([sys.executable, "-m", "orchardgen.cli", "da2", "train", str(ref), "--config",
                              str(cfg), "--out", str(out), "--init", "tiny", "--device", "cpu", *extra],

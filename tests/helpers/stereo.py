@@ -64,3 +64,21 @@ def rig(baseline, yaw=0.3):
     right = left.copy()
     right[:3, 3] += R[:, 0] * baseline
     return left, right
+
+
+def noisy_metric_set(ref, name: str) -> str:
+    """Write a noisy, biased metric prediction set ``name`` for every frame of the dataset ``ref`` (1.3 × depth,
+    5 m where there is none, N(0, 0.05) noise, seed 0): the refiners' test input."""
+    import numpy as np
+
+    from orchardgen import dataset
+    from orchardgen.depth.predictions import Writer
+
+    ds = dataset.open(ref)
+    rng = np.random.default_rng(0)
+    with Writer(ref, name, "metric", {"test": True}) as w:
+        for e in ds.shards:
+            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
+                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
+        w.finish([], [])
+    return name

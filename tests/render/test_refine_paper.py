@@ -10,13 +10,13 @@ process); the rest is in tests/unit/test_refine_paper.py.
 import json
 import logging
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from orchardgen.refine.config import RefineConfig  # noqa: E402
 from orchardgen.refine.models import PaperStereoUNet, parameter_counts, tiny_dino
+from tests.helpers.stereo import noisy_metric_set
 
 
 # ---------------------------------------------------------------------- the paper CNN
@@ -36,17 +36,7 @@ def inputs(ref):
     """A noisy, biased metric input set for every frame of the tiny dataset."""
     import shutil
 
-    from orchardgen import dataset
-    from orchardgen.depth.predictions import Writer
-
-    name = "refine_paper_in"
-    ds = dataset.open(ref)
-    rng = np.random.default_rng(0)
-    with Writer(ref, name, "metric", {"test": True}) as w:
-        for e in ds.shards:
-            w.write_task(e["task_id"], ((f["frame_id"], np.where(f["depth"] > 0, f["depth"] * 1.3, 5.0)
-                                         + rng.normal(0, 0.05, f["depth"].shape)) for f in ds.rows(e)))
-        w.finish([], [])
+    name = noisy_metric_set(ref, "refine_paper_in")
     yield name
     for p in (ref / "predictions").glob(f"{name}*"):
         shutil.rmtree(p, ignore_errors=True)
