@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -14,7 +15,7 @@ SCHEMA = "orchardgen.study/1"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 BOX_MODES = ("none", "union", "weighted", "balanced", "anchor")
 TARGETS = ("trunk", "tree")  # a dataset's mask: fitted, trained and selected on
-MASKINGS = ("target", "none")  # [finetune] masking: the dataset's target, or every pixel with GT ("No mask")
+REFINER_MODELS, REFINER_INPUTS = ("cnn", "dino"), ("rgbd", "rgb", "depth")
 
 
 def _names(values, t: Table, key: str) -> None:
@@ -120,7 +121,8 @@ class Composition:
     materials: list[str] | None = opt(None, doc="default: [finetune.select]'s, else [select]'s")
     views: list[str] | None = opt(None, doc="default: [finetune.select]'s, else [select]'s")
     target: str | None = opt(None, choices=(*TARGETS, "all"), doc="trained on (all: every pixel with GT, 'No"
-                             " mask'); default: each of [finetune] masking")
+                             " mask'); default: the dataset's target, and all too on a [finetune] no_mask"
+                             " dataset")
 
     def config_check(self, t: Table):
         _names(self.materials or [], t, "materials")
@@ -138,9 +140,8 @@ class Finetune:
     compositions: tuple[Composition, ...] = opt(())
     select: Select | None = opt(None, doc="the box-mode runs' frames and the compositions' materials and views"
                                 " (default: the recipe's [select])")
-    masking: list[str] = opt(["target"], choices=MASKINGS, min_len=1,
-                             doc="the compositions are trained once per masking: target (the dataset's mask) and"
-                                 " none (every pixel with GT: Table 5's 'No mask' rows)")
+    no_mask: list[str] = opt([], doc="datasets whose compositions are also trained on every pixel with GT, as"
+                             " variant <name>_all (Table 5's 'No mask' rows: the paper's TRUNK only)")
     epochs: int | None = opt(None, lo=1)
     patience: int | None = opt(None, lo=0)
     size: int | None = opt(None, lo=14)
@@ -152,19 +153,55 @@ class Finetune:
 
 
 @dataclass(frozen=True)
+class RefineGrid:
+    """One table's refiner configurations (``[[refine.grids]]``): the product of its axes, each defaulting to
+    [refine]'s; the study runs the union of its grids' configurations, each once."""
+
+    name: str = opt(doc="what the grid is for (e.g. the paper table it serves)")
+    datasets: list[str] | None = opt(None, doc="default: [refine] datasets")
+    models: list[str] | None = opt(None, choices=REFINER_MODELS)
+    inputs: list[str] | None = opt(None, choices=REFINER_INPUTS)
+    pairs: list[int] | None = opt(None, lo=1, hi=4)
+    fusion: list[bool] | None = opt(None)
+    sources: list[str] | None = opt(None)
+
+    def config_check(self, t: Table):
+        _names([self.name], t, "name")
+
+
+@dataclass(frozen=True)
+class RefinerRun:
+    """One refiner configuration of a dataset: ``source`` is its depth source (``—`` for RGB only), ``reads``
+    the source whose prediction set it reads (RGB only: its grid's first; the depth is not an input)."""
+
+    source: str
+    model: str
+    inputs: str
+    pairs: int
+    fusion: bool
+    reads: str
+
+    @property
+    def name(self) -> str:
+        src = "" if self.inputs == "rgb" else self.source.replace(":", "-") + "_"
+        return f"{src}{self.model}_{self.inputs}_p{self.pairs}_{'fusion' if self.fusion else 'nofusion'}"
+
+
+@dataclass(frozen=True)
 class Refine:
     enabled: bool = opt(True)
     datasets: list[str] = opt(["SPUR"])
     input: str = opt("", doc="prediction set the refiners start from (default: the first model, calibrated)")
     config: str | None = opt(None, doc="a refiner configuration (relative to the recipe)")
-    models: list[str] = opt(["cnn"], choices=("cnn", "dino"))
-    inputs: list[str] = opt(["rgbd"], choices=("rgbd", "rgb", "depth"))
+    models: list[str] = opt(["cnn"], choices=REFINER_MODELS)
+    inputs: list[str] = opt(["rgbd"], choices=REFINER_INPUTS)
     pairs: list[int] = opt([1], lo=1, hi=4)
     fusion: list[bool] = opt([True])
     sources: list[str] = opt(["calibrated"], doc="depth the refiners start from (the paper's 'depth source' and"
                              " 'calib' axes): raw (the input model's own maps), calibrated (its α, β fit applied),"
-                             " ft:VARIANT (a fine-tuned model: a box mode or composition of [finetune]; it then"
-                             " predicts every frame)")
+                             " ft:VARIANT (a fine-tuned model: a box mode or composition of [finetune], <name>_all"
+                             " for its no-mask run; it then predicts every frame)")
+    grids: tuple[RefineGrid, ...] = opt((), doc="the tables' grids (default: one, the product of the axes above)")
     epochs: int | None = opt(None, lo=1)
     size: str | None = opt(None)
     base: int | None = opt(None, lo=1, hi=1024, doc="channels of the first U-Net level (default: the config's)")
@@ -178,9 +215,43 @@ class Refine:
         """The fine-tuning variant a ``ft:VARIANT`` source names, else None."""
         return source[3:] if source.startswith("ft:") else None
 
+    def _grids(self) -> tuple[RefineGrid, ...]:
+        return self.grids or (RefineGrid("grid"),)
+
+    def all_sources(self) -> list[str]:
+        """Every depth source a grid names, in order."""
+        return list(dict.fromkeys(s for g in self._grids() for s in (g.sources or self.sources)))
+
+    def runs(self, dataset: str) -> list[RefinerRun]:
+        """The refiner configurations of ``dataset``: its grids' union, in order, each once (an RGB-only refiner
+        once per model, pairs and fusion: it has no depth source)."""
+        out: dict[str, RefinerRun] = {}
+        for g in self._grids():
+            if dataset not in (g.datasets or self.datasets):
+                continue
+            sources = g.sources or self.sources
+            for model, inputs, pairs, fusion in itertools.product(g.models or self.models, g.inputs or self.inputs,
+                                                                  g.pairs or self.pairs, g.fusion or self.fusion):
+                for src in sources[:1] if inputs == "rgb" else sources:
+                    run = RefinerRun("—" if inputs == "rgb" else src, model, inputs, pairs, fusion, src)
+                    out.setdefault(run.name, run)
+        return list(out.values())
+
     def ft_variants(self) -> set[str]:
         """The fine-tuning variants the refiners start from (they predict every frame)."""
-        return {v for v in map(self.variant_of, self.sources) if v} if self.enabled else set()
+        return {v for v in map(self.variant_of, self.all_sources()) if v} if self.enabled else set()
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One fine-tuning run per seed: ``group`` mode or composition, its ``name`` (also its prediction sets' and
+    a refiner source's ``ft:NAME``), box mode, frames and training target (None: the dataset's)."""
+
+    group: str
+    name: str
+    box_mode: str
+    select: Select
+    target: str | None
 
 
 @dataclass(frozen=True)
@@ -223,8 +294,19 @@ class StudyRecipe:
         _names(comps, t, "finetune.compositions")
         if len(set(comps)) != len(comps):
             t.fail("finetune.compositions", f"names repeat: {comps}")
-        if len(set(self.finetune.masking)) != len(self.finetune.masking):
-            t.fail("finetune.masking", f"name each masking once: {self.finetune.masking}")
+        ft = fixed.get("finetune", self.finetune)
+        for d in ft.no_mask:
+            if ft.enabled and d not in ft.datasets:
+                t.fail("finetune.no_mask", f"{d!r} is not one of the [finetune] datasets {ft.datasets}")
+        rf = fixed.get("refine", self.refine)
+        grids = [g.name for g in rf.grids]
+        if len(set(grids)) != len(grids):
+            t.fail("refine.grids", f"names repeat: {grids}")
+        for g in rf.grids:
+            for d in g.datasets or []:
+                if rf.enabled and d not in rf.datasets:
+                    t.fail(f"refine.grids.{g.name}.datasets", f"{d!r} is not one of the [refine] datasets"
+                           f" {rf.datasets}")
         if self.refine.enabled and self.refine.input and self.refine.input not in names:
             t.fail("refine.input", f"{self.refine.input!r} is not one of the models {names}")
         if self.refine.enabled and not self.refine.input and not self.models:
@@ -235,9 +317,11 @@ class StudyRecipe:
 
     def _check_sources(self, t: Table, comps: list[str], fixed: dict) -> None:
         rf, ft, cal = (fixed.get(k, getattr(self, k)) for k in ("refine", "finetune", "calibration"))
-        if not rf.sources or len(set(rf.sources)) != len(rf.sources):
-            t.fail("refine.sources", f"name each source once, at least one: {rf.sources}")
-        for src in rf.sources:
+        for key, srcs in [("refine.sources", rf.sources)] + [(f"refine.grids.{g.name}.sources", g.sources)
+                                                            for g in rf.grids if g.sources is not None]:
+            if not srcs or len(set(srcs)) != len(srcs):
+                t.fail(key, f"name each source once, at least one: {srcs}")
+        for src in rf.all_sources():
             v = rf.variant_of(src)
             if v is None:
                 if src not in ("raw", "calibrated"):
@@ -247,13 +331,31 @@ class StudyRecipe:
                     t.fail("refine.sources", "'calibrated' needs [calibration] enabled on the refiners' datasets"
                            + (f" (not on {missing})" if cal.enabled else ""))
                 continue
-            if v not in list(ft.box_modes) + comps:
-                t.fail("refine.sources", f"{src!r}: {v!r} is not a box mode or composition of [finetune]")
             if not ft.enabled:
                 t.fail("refine.sources", f"{src!r} needs [finetune] enabled")
-            missing = [d for d in rf.datasets if d not in ft.datasets]
+            users = [d for d in rf.datasets if any(r.reads == src for r in rf.runs(d))]
+            missing = [d for d in users if d not in ft.datasets]
             if missing:
                 t.fail("refine.sources", f"{src!r}: datasets {missing} are not fine-tuned ([finetune] datasets)")
+            for d in users:
+                names = [x.name for x in self.finetune_variants(d, ft)]
+                if v not in names:
+                    t.fail("refine.sources", f"{src!r}: {v!r} is not a fine-tuning variant of {d}: {names}")
+
+    def finetune_variants(self, dataset: str, ft: Finetune | None = None) -> list[Variant]:
+        """The fine-tuning runs of ``dataset`` per seed: each box mode, and each composition on the dataset's
+        target and, on a ``no_mask`` dataset, on every pixel with GT (``<name>_all``); a composition's own
+        ``target`` replaces both."""
+        ft = ft or self.finetune
+        sel = ft.select or self.select
+        out = [Variant("mode", bm, bm, sel, None) for bm in ft.box_modes]
+        for c in ft.compositions:
+            comp = Select(sel.materials if c.materials is None else c.materials, list(c.camera_sets),
+                          sel.views if c.views is None else c.views)
+            targets = [c.target] if c.target else [None] + (["all"] if dataset in ft.no_mask else [])
+            out += [Variant("composition", c.name + ("_all" if t == "all" else ""), c.box_mode, comp, t)
+                    for t in targets]
+        return out
 
     def selection(self, step: str) -> Select:
         """The frames ``step`` (calibration, anchor, finetune, refine) reads: its own [STEP.select], else [select]."""

@@ -126,7 +126,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
         need_pred |= set(a.datasets)
     if rec.refine.enabled:
         need_pred |= set(rec.refine.datasets)
-    rf_model_sources = rec.refine.enabled and any(src in ("raw", "calibrated") for src in rec.refine.sources)
+    rf_model_sources = rec.refine.enabled and any(src in ("raw", "calibrated") for src in rec.refine.all_sources())
     for label in rec.datasets:
         if label not in need_pred:
             continue
@@ -195,25 +195,15 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
     # ---- fine-tuning per box-loss mode and composition, per seed
     ft = rec.finetune
     if ft.enabled:
-        from orchardgen.study.recipe import Select
-
-        sel_f = rec.selection("finetune")
-        # (group, variant, box mode, selection, target: None = the dataset's); each composition once per masking
-        # (run and set names of the dataset's target unchanged: a refiner source ft:VARIANT names them)
-        variants = [("mode", bm, bm, sel_f, None) for bm in ft.box_modes]
-        for v in ft.compositions:
-            comp = Select(sel_f.materials if v.materials is None else v.materials, list(v.camera_sets),
-                          sel_f.views if v.views is None else v.views)
-            targets = [v.target] if v.target else [None if mk == "target" else "all" for mk in ft.masking]
-            variants += [("composition", v.name + ("" if t in (None, "trunk", "tree") else f"_{t}"), v.box_mode,
-                          comp, t) for t in targets]
         tiny = ft.init == "tiny"
         sizes = {"epochs": ft.epochs, "patience": ft.patience, "size": ft.size, "batch_size": ft.batch_size,
                  "max_steps_per_epoch": ft.max_steps_per_epoch}
         for label in ft.datasets:
             d, ds = data[label], str(data[label])
             n = fcount(label)
-            for (group, vname, bm, sel, target), seed in itertools.product(variants, rec.seeds):
+            for (group, vname, bm, sel, target), seed in itertools.product(
+                    [(v.group, v.name, v.box_mode, v.select, v.target) for v in rec.finetune_variants(label)],
+                    rec.seeds):
                 run = out / "finetune" / label / f"{group}_{vname}" / f"s{seed}"
                 target = target or rec.datasets[label].target
                 tid = f"train:{label}:{group}_{vname}:s{seed}"
@@ -266,20 +256,18 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
         for label in rf.datasets:
             d, ds = data[label], str(data[label])
             n = fcount(label)
-            for source, model, inputs, pairs, fusion in itertools.product(rf.sources, rf.models, rf.inputs,
-                                                                          rf.pairs, rf.fusion):
-                cname = (f"{source.replace(':', '-')}_{model}_{inputs}_p{pairs}_"
-                         f"{'fusion' if fusion else 'nofusion'}")
+            for r in rf.runs(label):
+                cname = r.name
                 for seed in rec.seeds:
-                    src, dep = refine_input(label, start, source, seed)
+                    src, dep = refine_input(label, start, r.reads, seed)
                     run = out / "refine" / label / cname / f"s{seed}"
                     cfg = learners.refiner_config(config, src, {
-                        "model": model, "inputs": inputs, "pairs": pairs, "fusion": fusion, "seed": seed,
+                        "model": r.model, "inputs": r.inputs, "pairs": r.pairs, "fusion": r.fusion, "seed": seed,
                         "epochs": rf.epochs, "size": rf.size, "base": rf.base, "levels": rf.levels, "dino": dino,
                         "target": rf.target or rec.datasets[label].target})
-                    meta = {"dataset": label, "config": cname, "model": model, "inputs": inputs, "pairs": pairs,
-                            "fusion": fusion, "seed": seed, "source": source, "input_set": src, "run": str(run),
-                            "dino": rf.dino or ("tiny" if model == "dino" else None),
+                    meta = {"dataset": label, "config": cname, "model": r.model, "inputs": r.inputs,
+                            "pairs": r.pairs, "fusion": r.fusion, "seed": seed, "source": r.source, "input_set": src,
+                            "run": str(run), "dino": rf.dino or ("tiny" if r.model == "dino" else None),
                             **reads(seed, sel_r, target=cfg.target)}
                     rid = f"refine:{label}:{cname}:s{seed}"
                     add(Step(rid, "refine", learners.RefineJob(ds, str(run), cfg, draw(seed, sel_r)),

@@ -315,7 +315,7 @@ camera_sets = ["box_stereo"]
 datasets = ["TRUNK", "SPUR"]
 config = "{ROOT / 'configs' / 'train_default.toml'}"
 box_modes = ["anchor"]
-masking = ["target", "none"]
+no_mask = ["TRUNK"]
 epochs = 1
 size = 28
 batch_size = 2
@@ -345,9 +345,9 @@ def test_study_tables_have_both_halves(ref, tmp_path, cli):
     got = check_halves(out, 2)
     comps = json.loads((out / "tables" / "compositions.json").read_text())["rows"]
     assert sorted((r["dataset"], r["variant"]) for r in comps) == [
-        ("SPUR", "boxes"), ("SPUR", "boxes_all"), ("TRUNK", "boxes"), ("TRUNK", "boxes_all")]
+        ("SPUR", "boxes"), ("TRUNK", "boxes"), ("TRUNK", "boxes_all")]
     assert got["box_modes"] == {"TRUNK": 1, "SPUR": 1}
-    cfg = json.loads((out / "finetune" / "SPUR" / "composition_boxes_all" / "s0" / "run_config.json").read_text())
+    cfg = json.loads((out / "finetune" / "TRUNK" / "composition_boxes_all" / "s0" / "run_config.json").read_text())
     assert '"target": "all"' in json.dumps(cfg) and '"rig_views": ["l", "r"]' in json.dumps(cfg)
 
 

@@ -42,7 +42,7 @@ def test_refine_sources(tmp_path):
             f'config = "{ROOT / "configs" / "train_default.toml"}"\n')
     p = tmp_path / "r.toml"
     for body, msg in (('[refine]\nsources = ["cooked"]\n', r"refine.sources: 'cooked': one of raw"),
-                      ('[refine]\nsources = ["ft:union"]\n', r"'union' is not a box mode or composition"),
+                      ('[refine]\nsources = ["ft:union"]\n', r"'union' is not a fine-tuning variant of SPUR: \['anchor'\]"),
                       ('[finetune]\nenabled = false\n', None),
                       ('[refine]\nsources = ["raw", "raw"]\n', r"name each source once")):
         text = head + body if "[finetune]" not in body else head.replace('[finetune]\n', body)
@@ -52,6 +52,19 @@ def test_refine_sources(tmp_path):
             msg = r"refine.sources: 'ft:anchor' needs \[finetune\] enabled"
         with pytest.raises(InputError, match=msg):
             recipes.load(p)
+    # a composition's no-mask run (<name>_all) is a source where [finetune] no_mask trains it
+    comp = '[[finetune.compositions]]\nname = "box_only"\ncamera_sets = ["box_cam"]\n'
+    p.write_text(head + '[refine]\nsources = ["ft:box_only_all"]\n' + comp)
+    with pytest.raises(InputError, match=r"'box_only_all' is not a fine-tuning variant of SPUR: \['anchor', 'box_only'\]"):
+        recipes.load(p)
+    p.write_text(head.replace('[finetune]\n', '[finetune]\nno_mask = ["SPUR"]\n')
+                 + '[refine]\nsources = ["ft:box_only_all"]\n' + comp)
+    run = [s for s in plan(recipes.load(p), tmp_path / "out") if s.kind == "refine"][0]
+    assert run.deps == ["ft_predict:SPUR:composition_box_only_all:s0"]
+    assert run.meta["input_set"] == "ft_composition_box_only_all_s0"
+    p.write_text(head.replace('[finetune]\n', '[finetune]\nno_mask = ["TRUNK"]\n'))
+    with pytest.raises(InputError, match=r"finetune.no_mask: 'TRUNK' is not one of the \[finetune\] datasets"):
+        recipes.load(p)
     p.write_text(head + '[calibration]\nenabled = false\n[anchor]\nenabled = false\n[refine]\n'
                  'sources = ["calibrated"]\n')
     with pytest.raises(InputError, match=r"'calibrated' needs \[calibration\] enabled"):
@@ -113,3 +126,36 @@ def test_refiner_tables_name_the_dino_each_run_used(tmp_path):
         refiner_encoder(run("e", modle="dino", inputs="rgb"))
 
 
+
+
+def test_refine_grids(tmp_path):
+    """[[refine.grids]]: the union of the tables' products, each configuration once, RGB only without a depth
+    source; without grids, one product of [refine]'s axes; a grid's bad dataset or repeated name is refused."""
+    from orchardgen.study import recipe as recipes
+
+    head = ('schema = "orchardgen.study/1"\nseeds = [0]\n[datasets.TRUNK]\npath = "x"\n[datasets.SPUR]\npath = "y"\n'
+            '[[models]]\nname = "m"\npredictor = "test-luma"\n[finetune]\nenabled = false\n'
+            '[refine]\ndatasets = ["TRUNK", "SPUR"]\nmodels = ["cnn", "dino"]\ninputs = ["rgbd", "rgb"]\n'
+            'sources = ["raw", "calibrated"]\n')
+    p = tmp_path / "r.toml"
+    p.write_text(head)
+    names = [r.name for r in recipes.load(p).refine.runs("TRUNK")]
+    # the product: rgbd per source, rgb once per encoder
+    assert names == ["raw_cnn_rgbd_p1_fusion", "calibrated_cnn_rgbd_p1_fusion", "cnn_rgb_p1_fusion",
+                     "raw_dino_rgbd_p1_fusion", "calibrated_dino_rgbd_p1_fusion", "dino_rgb_p1_fusion"]
+    grids = ('[[refine.grids]]\nname = "a"\nmodels = ["cnn"]\ninputs = ["rgbd"]\nfusion = [true, false]\n'
+             '[[refine.grids]]\nname = "b"\ndatasets = ["SPUR"]\nmodels = ["cnn"]\ninputs = ["rgbd"]\n'
+             'sources = ["raw"]\npairs = [1, 2]\n')
+    p.write_text(head + grids)
+    rf = recipes.load(p).refine
+    assert [r.name for r in rf.runs("TRUNK")] == ["raw_cnn_rgbd_p1_fusion", "calibrated_cnn_rgbd_p1_fusion",
+                                                  "raw_cnn_rgbd_p1_nofusion", "calibrated_cnn_rgbd_p1_nofusion"]
+    assert [r.name for r in rf.runs("SPUR")][-1] == "raw_cnn_rgbd_p2_fusion" and len(rf.runs("SPUR")) == 5
+    for body, msg in ((grids.replace('"b"', '"a"'), r"refine.grids: names repeat: \['a', 'a'\]"),
+                      (grids.replace('["SPUR"]', '["SIDE"]'), r"refine.grids.b.datasets: 'SIDE' is not one of"),
+                      (grids.replace('sources = ["raw"]', 'sources = ["raw", "ft:x"]'),
+                       r"refine.sources: 'ft:x' needs \[finetune\] enabled"),
+                      (grids.replace('pairs = [1, 2]', 'pairs = [5]'), r"refine.grids.*pairs")):
+        p.write_text(head + body)
+        with pytest.raises(InputError, match=msg):
+            recipes.load(p)

@@ -52,11 +52,13 @@ def _rows(output):
 def test_paper_dry_run_counts_app_b(paper_dry):
     rows = _rows(paper_dry)
     # App. B: 432 training and 108 validation frames per composition and box mode (8 + 2 trees x 54 rigs, one
-    # view each, l or r), bark_brown_02 only; both halves (TRUNK Tables 4-6, SPUR 11-12), with and without mask
+    # view each, l or r), bark_brown_02 only; both halves (TRUNK Tables 4-6, SPUR 11-12), TRUNK's compositions
+    # with and without mask (Table 5), SPUR's on the tree only (Table 11)
     for label, comp, modes in (("TRUNK", "4, 5", "6"), ("SPUR", "11", "12")):
         ft = {k: v for k, v in rows.items() if k[2] == label and k[1] in ("compositions", "box modes")}
-        assert {k[3] for k in ft if k[1] == "compositions"} == {
-            "half_and_half", "box_only", "cam_only", "half_and_half_all", "box_only_all", "cam_only_all"}
+        comps = {"half_and_half", "box_only", "cam_only"}
+        assert {k[3] for k in ft if k[1] == "compositions"} == (
+            comps | {f"{c}_all" for c in comps} if label == "TRUNK" else comps)
         assert {k[3] for k in ft if k[1] == "box modes"} == {"none", "union", "weighted", "balanced", "anchor"}
         assert {k[0] for k in ft if k[1] == "compositions"} == {comp}
         assert {k[0] for k in ft if k[1] == "box modes"} == {modes}
@@ -71,10 +73,34 @@ def test_paper_dry_run_counts_app_b(paper_dry):
         for table in ("calibration", "anchors"):
             (key, (train, val, how)), = [(k, v) for k, v in rows.items() if k[1] == table and k[2] == label]
             assert (train, val) == (768, 192) and how.startswith("bark_brown_02 · box_cam · views l,r")
-        # refiners: every configuration on the box family's l/r views (108 per tree)
+        # refiners: the tables' configurations (Tables 7-8 / 13-14 at 1 pair, SPUR's Table 15 at 2-4 pairs too)
+        # on the box family's l/r views (108 per tree)
         (key, (train, val, how)), = [(k, v) for k, v in rows.items() if k[1] == "refiners" and k[2] == label]
-        assert (train, val) == (864, 216) and key[3] == "144 configurations"
-    assert len(rows) == 2 * (2 + 6 + 5 + 1)
+        assert (train, val) == (864, 216) and key[3] == f"{14 if label == 'TRUNK' else 20} configurations"
+    assert len(rows) == (2 + 6 + 5 + 1) + (2 + 3 + 5 + 1)
+
+
+def test_paper_refiner_grids_are_the_paper_tables_cells():
+    """Every refiner configuration studies/paper.toml runs is a cell of the paper's Tables 7-8 and 13-16, and
+    every such cell has its configuration (the refiners' raw and α, β rows taken as Depth Pro's); an RGB-only
+    refiner runs once, not once per depth source."""
+    from orchardgen.study import recipe as recipes
+    from orchardgen.study.specs import refiner_cells
+
+    rec = recipes.load(ROOT / "studies" / "paper.toml")
+    cuts = refiner_cells("depth_pro", rec.refine.all_sources())
+    cells = [c for cs in cuts.values() for c in cs]
+    for label in ("TRUNK", "SPUR"):
+        runs = rec.refine.runs(label)
+        assert len({r.name for r in runs}) == len(runs) == (14 if label == "TRUNK" else 20)
+        keys = [{"model": r.model, "inputs": r.inputs, "pairs": r.pairs, "fusion": "on" if r.fusion else "off",
+                 "source": r.source} for r in runs]
+        mine = [c for c in cells if c.dataset == label]
+        for c in mine:
+            assert any(all(k[n] == v for n, v in c.keys) for k in keys), (label, c.table, c.row)
+        for k in keys:
+            assert any(all(k[n] == v for n, v in c.keys) for c in mine), (label, k)
+        assert [(r.source, r.reads) for r in runs if r.inputs == "rgb"] == [("—", "raw")]
 
 
 def test_counts_come_from_the_plan(tmp_path):
@@ -104,7 +130,7 @@ def test_steps_carry_selection_and_target(tmp_path):
     assert reading and all(isinstance(s.meta["selection"], str) and s.meta["selection"] for s in reading)
     trains = [s for s in steps if s.kind == "train"]
     assert {(s.meta["dataset"], s.meta["target"]) for s in trains} == {
-        ("TRUNK", "trunk"), ("TRUNK", "all"), ("SPUR", "tree"), ("SPUR", "all")}
+        ("TRUNK", "trunk"), ("TRUNK", "all"), ("SPUR", "tree")}  # "No mask": TRUNK's compositions only
     for s in trains:
         assert s.job.config.target == s.meta["target"]
         assert s.meta["target"] == "all" or s.job.config.box_mode != "none" or s.meta["group"] == "composition" \
@@ -130,7 +156,7 @@ PATHS = {"name", "split_trees", "datasets.TRUNK.path", "datasets.SPUR.path", "da
          "datasets.SPUR.recipe", "datasets.TRUNK.jobs", "datasets.SPUR.jobs", "models[0].name",
          "models[0].weights", "models[0].checkpoint_kind", "finetune.init", "refine.input", "refine.dino"}
 #: lists the scale model may shorten (fewer seeds, fewer stereo pairs): a non-empty part of the paper's
-COUNTS = {"seeds", "refine.pairs"}
+COUNTS = {"seeds", "refine.grids[stereo_pairs].pairs"}
 
 
 def _flat(doc, prefix=""):
@@ -141,7 +167,7 @@ def _flat(doc, prefix=""):
             out.update(_flat(v, key + "."))
         elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
             for i, x in enumerate(v):
-                out.update(_flat(x, f"{key}[{x.get('name', i) if 'compositions' in key else i}]."))
+                out.update(_flat(x, f"{key}[{x['name'] if key.endswith(('compositions', 'grids')) else i}]."))
         else:
             out[key] = v
     return out
