@@ -411,6 +411,11 @@ def specs(rec, steps) -> list[Spec]:
     return out
 
 
+def _table15(row) -> bool:
+    """A refiner row of Table 15's population: RGB + D from a fine-tuned model's depth, fusion on."""
+    return row["inputs"] == "rgbd" and str(row["source"]).startswith("ft:") and row["fusion"] == "on"
+
+
 def _stages(rec, tabs: list[Table]) -> Table | None:
     """Table 1: the best of each stage, per dataset."""
     by = {t.name: t for t in tabs}
@@ -428,10 +433,18 @@ def _stages(rec, tabs: list[Table]) -> Table | None:
             for key, stage in (("uncal", "uncalibrated"), ("cal", "calibrated"), ("best", "best preprocessing")):
                 cands.append(best_of("calibration", stage, lambda r: r["model"], key))
         cands.append(best_of("anchors", "box anchor", lambda r: f"{r['model']} {r['strategy']}"))
-        cands.append(best_of("box_modes", "fine-tuned", lambda r: f"box mode {r['variant']}"))
+        # the paper's rows: its anchor loss (mode D, where it ran), DA2-ft, and each encoder's best RGB + D
+        # refinement of the fine-tuned depth with fusion (Table 15's population, where the grid has it)
+        modes = by["box_modes"].rows if "box_modes" in by else []
+        anchor = any(r["variant"] == "anchor" and r["dataset"] == d for r in modes)
+        cands.append(best_of("box_modes", "fine-tuned", lambda r: f"box mode {r['variant']}",
+                             keep=lambda r: not anchor or r["variant"] == "anchor"))
         cands.append(best_of("compositions", "fine-tuned (composition)", lambda r: r["variant"]))
-        for enc in sorted({r["model"] for r in (by["refiners"].rows if "refiners" in by else [])}):
-            cands.append(best_of("refiners", f"refined ({enc})", lambda r: r["config"], keep=lambda r: r["model"] == enc))
+        refs = [r for r in (by["refiners"].rows if "refiners" in by else []) if r["dataset"] == d]
+        for enc in sorted({r["model"] for r in refs}):
+            t15 = [r for r in refs if r["model"] == enc and _table15(r)]
+            cands.append(best_of("refiners", f"refined ({enc})", lambda r: r["config"],
+                                 keep=lambda r, e=enc, t=bool(t15): r["model"] == e and (not t or _table15(r))))
         rows += [{"dataset": d, **c} for c in cands if c]
     if not rows:
         return None
@@ -440,10 +453,11 @@ def _stages(rec, tabs: list[Table]) -> Table | None:
               paper=["1"], weights="; ".join(sorted({x.weights for x in tabs if x.weights})),
               not_pretrained=any(t.not_pretrained for t in tabs),
               notes=["stages differ in masks and scoring (calibration/anchors: the calibration mask; fine-tuning: the"
-                     " training target; refiners: their target at the working size); refined: the best of each"
-                     " encoder", "the paper's Table 1 rows are SPUR's: fine-tuned = its anchor loss (Table 12's"
-                     " mode D), fine-tuned (composition) = DA2-ft single-view, refined = its CNN and DINO"
-                     " refinements (Table 15)", seed_note(rec)])
+                     " training target; refiners: their target at the working size)", "as the paper's Table 1"
+                     " (its rows are SPUR's): fine-tuned = the anchor loss (box mode anchor, Table 12's mode D),"
+                     " fine-tuned (composition) = DA2-ft single-view (the best composition), refined = each"
+                     " encoder's best RGB + D refinement of fine-tuned depth with fusion (Table 15's)",
+                     seed_note(rec)])
     t.rows = rows
     t.sources = sorted({s for x in tabs for s in x.sources})
     t.selections = selections_of(rows)

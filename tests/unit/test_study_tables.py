@@ -187,6 +187,8 @@ def test_index_report_and_headers_of_a_fake_study(tmp_path):
     steps = [_sweep(tmp_path, "SPUR", "depth_pro", s, u, c, b)
              for s, (u, c, b) in enumerate([(1.8, 0.42, 0.2), (1.9, 0.44, 0.22)])]
     steps += [_train(tmp_path, "SPUR", "mode", "anchor", s, r, 5, target="tree") for s, r in ((0, 0.11), (1, 0.13))]
+    # a lower box mode: Table 1's fine-tuned row is still the anchor loss
+    steps += [_train(tmp_path, "SPUR", "mode", "balanced", s, r, 5, target="tree") for s, r in ((0, 0.05), (1, 0.06))]
     out = tmp_path / "study"
     write_all(out, _recipe(), steps)
     index = json.loads((out / "tables" / "index.json").read_text())["paper_tables"]
@@ -195,7 +197,7 @@ def test_index_report_and_headers_of_a_fake_study(tmp_path):
     assert index["2"]["made"] is False and index["2"]["table"] is None
     assert index["2"]["reason"] == "no TRUNK rows: the recipe's [calibration] datasets are ['SPUR']"
     assert index["6"]["reason"] == "no TRUNK rows: the recipe's [finetune] datasets are ['SPUR']"
-    assert index["12"]["made"] is True and index["12"]["compared_rows"] == 1
+    assert index["12"]["made"] is True and index["12"]["compared_rows"] == 2
     assert index["10"]["reason"] == "no SPUR rows: the recipe's [anchor] is disabled"
     assert index["11"]["reason"] == "no SPUR rows: the recipe's [finetune] has no compositions"
     assert index["15"]["reason"] == "no SPUR rows: the recipe's [refine] is disabled"
@@ -212,6 +214,7 @@ def test_index_report_and_headers_of_a_fake_study(tmp_path):
 
     stages = {r["stage"]: r for r in json.loads((out / "tables" / "stages.json").read_text())["rows"]}
     assert stages["fine-tuned"]["paper_rmse"]["mean"] == 0.1136
+    assert stages["fine-tuned"]["which"] == "box mode anchor" and stages["fine-tuned"]["rmse"]["mean"] == 0.12
     assert stages["fine-tuned"]["paper_row"] == "Table 1: SPUR anchor loss | Box as scale anchor"
     assert stages["calibrated"]["paper_row"] is None
     # the report opens with the stages table, the paper's Table 1 beside it
@@ -252,6 +255,7 @@ def test_refiner_grid_and_slices_each_beside_their_own_paper_table(tmp_path):
         (("SPUR", "cnn", "rgbd", "raw", 1, True), [(0.10, 50), (0.11, 52)]),
         (("SPUR", "dino", "rgbd", "ft:anchor", 3, True), [(0.05, 20), (0.04, 24)]),
         (("SPUR", "cnn", "rgbd", "ft:anchor", 4, True), [(0.06, 30), (0.06, 30)]),
+        (("SPUR", "dino", "rgb", "—", 1, True), [(0.01, 5), (0.01, 5)]),  # lower, but not Table 1's kind
         (("TRUNK", "dino", "rgbd", "ft:anchor", 1, True), [(0.04, 19), (0.05, 21)])) for s, (r, e) in enumerate(runs)]
     models = [SimpleNamespace(name="depth_pro", source="imported from x", pretrained=True)]
     rec = _recipe(models=models, finetune=SimpleNamespace(init="/w/da2"),
@@ -279,6 +283,8 @@ def test_refiner_grid_and_slices_each_beside_their_own_paper_table(tmp_path):
     assert tabs["refiners"].selections == ["SPUR: box_cam · l/r", "TRUNK: box_cam · l/r"]
     stages = {(r["dataset"], r["stage"]): r for r in tabs["stages"].rows}
     assert stages["SPUR", "refined (dino)"]["paper_rmse"]["mean"] == 0.0445
+    # Table 1's refined rows are RGB + D from fine-tuned depth with fusion: not the lower RGB-only run
+    assert stages["SPUR", "refined (dino)"]["which"] == "ft-anchor_dino_rgbd_p3_fusion"
     assert stages["SPUR", "refined (cnn)"]["paper_row"] == "Table 1: CNN RGB+D refinement | DA2-ft depth, 4 pairs"
     assert stages["SPUR", "refined (cnn)"]["which"] == "ft-anchor_cnn_rgbd_p4_fusion"
     assert stages["TRUNK", "refined (dino)"]["paper_row"] is None
@@ -291,4 +297,4 @@ def test_refiner_grid_and_slices_each_beside_their_own_paper_table(tmp_path):
     assert row("refiners", **raw)["paper_row"] is None and row("refiner_inputs", **raw)["paper_row"] is None
     assert "raw and calibrated depth: no paper counterpart (the paper's refiners start from Depth Pro, [[models]]" \
            " depth_pro; these from da2_vitl)" in tabs["refiner_inputs"].markdown()
-    assert row("refiners", dataset="SPUR", model="dino")["paper_row"] == "Table 15: 3 | 6"
+    assert row("refiners", dataset="SPUR", model="dino", inputs="rgbd")["paper_row"] == "Table 15: 3 | 6"
