@@ -64,12 +64,15 @@ study: setup-train
 lint: setup
 	$(PY) -m pyflakes orchardgen tests bench
 
+# pytest-xdist: TEST_WORKERS processes (2: the CI machine's cores; 0 runs in this process), each file's tests on
+# one worker, the SLURM tests on one (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: setup lint
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
 
 # The fast loop: tests/unit (no Blender, no process started; tests/render and tests/e2e are left out).
 test-fast: setup
-	$(PY) -m pytest -q tests/unit $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests/unit $(PYTEST_ARGS)
 
 # The tests that start Blender (marker `blender`: tests/render and the e2e tests that render) on Blender 4.2 LTS,
 # in a venv of their own.

@@ -25,6 +25,15 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(kind)
         if kind == "render" or RENDERING & set(item.fixturenames):
             item.add_marker("blender")
+        # pytest-xdist (`make test`, `make test-fast`: --dist loadgroup): a file's tests stay on one worker (its
+        # module fixtures are built once), and every test of the one-node SLURM cluster on one worker (one cluster)
+        item.add_marker(pytest.mark.xdist_group("slurm" if "slurm_cluster" in item.fixturenames else str(item.path)))
+    if getattr(config.option, "numprocesses", None):
+        # the workers take the groups in this order: the long ones first (SLURM, then e2e, render, unit), so that
+        # the many short unit files fill the end of the run rather than one long file holding it up
+        rank = {"slurm": 0, "e2e": 1, "render": 2, "unit": 3}
+        items.sort(key=lambda it: rank.get("slurm" if "slurm_cluster" in it.fixturenames else
+                                           next((m.name for m in it.iter_markers() if m.name in FOLDERS), ""), 4))
 
 
 @pytest.fixture(autouse=True)

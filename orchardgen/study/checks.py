@@ -139,5 +139,5 @@ def _check_recipe(rec, planned: bool = False) -> None:
     if rf.enabled:
         if rf.config is not None:
             _exists(rec, rf.config, "refine.config")
-        if "dino" in rf.models and rf.dino not in (None, "tiny"):
+        if any(r.model == "dino" for d in rf.datasets for r in rf.runs(d)) and rf.dino not in (None, "tiny"):
             _exists(rec, rf.dino, "refine.dino")
