@@ -191,6 +191,18 @@ def dir_lock(path: str | os.PathLike, wait: bool = True) -> Iterator[bool]:
         os.close(fd)
 
 
+def lock_busy(path: str | os.PathLike) -> bool:
+    """Whether another process holds the :func:`dir_lock` at ``path`` now (a missing lock file: nobody; a
+    read-only folder, where nobody writes: no)."""
+    if not Path(path).exists():
+        return False
+    try:
+        with dir_lock(path, wait=False) as held:
+            return not held
+    except OSError:
+        return False
+
+
 def stray_temps(root: str | os.PathLike) -> list[Path]:
     """Every temp file of an atomic write under ``root`` (what killed writers leave), sorted."""
     root = Path(root)

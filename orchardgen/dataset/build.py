@@ -207,13 +207,20 @@ def temp_owner(p: Path) -> str | None:
 
 def task_busy(data_dir, task_id: str) -> bool:
     """Whether another process holds the task's lock now (its writes are in progress)."""
-    if not (Path(data_dir) / ".locks" / f"{task_id}.lock").exists():
-        return False
-    try:
-        with task_lock(data_dir, task_id) as locked:
-            return not locked
-    except OSError:  # a read-only dataset: nobody writes in it
-        return False
+    return atomic.lock_busy(ids.join(Path(data_dir) / ".locks", "task", task_id, ".lock", where="task_id"))
+
+
+def temp_busy(data_dir, p: Path) -> bool:
+    """Whether the atomic write that made the temp file ``p`` may be in progress: its writer holds the lock
+    every such write takes (a task's files: the task's; the plan, trees and manifest: the dataset's), or the
+    file is gone (renamed into place meanwhile)."""
+    data = Path(data_dir)
+    owner = temp_owner(p)
+    if p.parent in (data, data / "trees"):
+        busy = atomic.lock_busy(data / ".locks" / "dataset.lock")
+    else:
+        busy = owner is not None and task_busy(data, owner)
+    return busy or not p.exists()  # checked after the lock: a file still there was left by a killed writer
 
 
 def remove_temp_files(directory: Path, task_id: str) -> None:

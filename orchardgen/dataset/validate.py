@@ -282,7 +282,7 @@ def stray_files(data: Path, listed: set[str]) -> list[str]:
     """What does not belong in a finished dataset: files under shards/ that the manifest does not list, temp
     files of atomic writes anywhere (a killed writer's; not those of a task another process holds now) and
     staging folders of prediction sets (a killed or running writer's). One line each."""
-    from orchardgen.dataset.build import task_busy, temp_owner
+    from orchardgen.dataset.build import temp_busy
 
     out = []
     temps = set(atomic.stray_temps(data))
@@ -291,9 +291,8 @@ def stray_files(data: Path, listed: set[str]) -> list[str]:
         if p.is_file() and rel not in listed and p not in temps:
             out.append(f"{rel}: file under shards/ that the manifest does not list")
     for p in sorted(temps):
-        owner = temp_owner(p)
-        if owner is not None and task_busy(data, owner):
-            continue  # the write of a task another process holds: in progress, not left over
+        if temp_busy(data, p):
+            continue  # a write another process is making (a task's, or the plan's and manifest's): not left over
         out.append(f"{p.relative_to(data)}: temp file of an interrupted write (the next run of the command that"
                    " writes it removes it)")
     staging = data / "predictions" / ".staging~"

@@ -77,3 +77,33 @@ def test_neighbour_in_the_same_split_or_outside_the_dataset_is_fine(tmp_path):
     assert plans.make_plan(drecipes.load(same))["totals"]["tasks"] == 6
     outside = _recipes(tmp_path / "b")  # the scene's own neighbour (tiny_s0_000) is no dataset tree
     assert plans.make_plan(drecipes.load(outside))["totals"]["tasks"] == 6
+
+
+# --- two array tasks finishing together: a write in progress is not a leftover ---------------------------
+
+
+def test_validate_leaves_out_temp_files_of_writes_in_progress(tmp_path):
+    """The last two array tasks of a build finalize at about the same time: one writes dataset.json (its temp
+    file beside it, under the dataset lock) while the other validates. A temp file whose writer holds its lock
+    (the dataset's, a task's) or that is gone by the time the lock is looked at is not a leftover; the same
+    file with no writer is one (a killed run's)."""
+    from orchardgen import atomic
+    from orchardgen.dataset import build
+    from orchardgen.dataset.validate import validate
+    from tests.helpers.shards import make_dataset
+
+    data = make_dataset(tmp_path / "d")
+    assert validate(data) == []
+    for tmp, lock in ((data / ".dataset.json.k3j9.tmp", data / ".locks" / "dataset.lock"),
+                      (data / "trees" / ".t0.json.x1.tmp", data / ".locks" / "dataset.lock"),
+                      (data / "sidecars" / ".t0.bark.box.json.q7.tmp",
+                       data / ".locks" / "t0.bark.box.lock")):
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text("{")
+        with atomic.dir_lock(lock):  # another open file: a flock held "elsewhere", as by another process
+            assert validate(data) == [], tmp
+        (problem,) = validate(data)
+        assert problem.startswith(f"{tmp.relative_to(data)}: temp file of an interrupted write")
+        tmp.unlink()
+    # listed, then renamed into place before its lock was looked at: gone, so not a leftover
+    assert build.temp_busy(data, data / ".dataset.json.gone.tmp")
