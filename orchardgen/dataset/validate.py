@@ -184,7 +184,7 @@ def _findings_of(data: Path, sample_every: int, use_stamps: bool, e: dict) -> li
     return _shard_findings(data, e, sample_every, use_stamps)
 
 
-def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = False) -> list:
+def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = False, locked: bool = False) -> list:
     """What one manifest entry's shard and sidecar show on their own, in order: problem lines, and per row
     ``(lines, frame_id, lines_after, (tree_id, split))`` (frame_id None when the row's ids are bad: then
     nothing after); the frame id is checked against the other shards' by :func:`validate` between the two.
@@ -250,7 +250,7 @@ def _shard_findings(data: Path, e: dict, sample_every: int, use_stamps: bool = F
                 and x[3] == (e["tree_id"], e["split"]) for x in out)
     if (stamp is not None and clean and sample_every == 1 and stamp["sidecar_sha256"] is not None
             and _identity(p) == stamp["shard_identity"]):
-        _write_stamp(data, e, stamp)
+        _write_stamp(data, e, stamp, locked)
     return out
 
 
@@ -264,16 +264,25 @@ def _read_stamp(data: Path, e: dict) -> dict | None:
     return stamps.verified(doc)
 
 
-def _write_stamp(data: Path, e: dict, stamp: dict) -> None:
-    """Write a shard's signed stamp unless it is there already; a dataset that cannot be written to
-    (read-only, full), or a user without a stamp key, just has no stamp."""
+def _write_stamp(data: Path, e: dict, stamp: dict, locked: bool = False) -> None:
+    """Write a shard's signed stamp unless it is there already, under its task's lock (``locked``: the caller
+    holds it), so that another validator does not take the stamp's temp file for a killed writer's; a task
+    another process holds, a dataset that cannot be written to (read-only, full), or a user without a stamp
+    key just has no stamp."""
+    from orchardgen.dataset.build import task_lock
+
     if _read_stamp(data, e) == stamp:
         return
     signed = stamps.sign(stamp)
     if signed is None:
         return
     try:
-        atomic.write_json(stamp_path(data, e), signed, sort_keys=True)
+        if locked:
+            atomic.write_json(stamp_path(data, e), signed, sort_keys=True)
+            return
+        with task_lock(data, e["task_id"]) as held:
+            if held:
+                atomic.write_json(stamp_path(data, e), signed, sort_keys=True)
     except OSError:
         pass
 
@@ -328,8 +337,8 @@ def check_shard(data_dir, entry: dict) -> list[str]:
     """The checks of one shard on its own (no other shard is looked at), every frame, stamping it when it
     passes: for a build to call when a task's shard and sidecar are written, so that finalize does not read
     the shard's rows again (``entry``: the manifest entry, :func:`orchardgen.dataset.manifest.entry_of`).
-    Returns the problem lines (empty: stamped)."""
-    found = _shard_findings(Path(data_dir), entry, 1)
+    Returns the problem lines (empty: stamped). The caller holds the task's lock."""
+    found = _shard_findings(Path(data_dir), entry, 1, locked=True)
     return [x for x in found if isinstance(x, str)] + [line for x in found if not isinstance(x, str)
                                                       for line in x[0] + x[2]]
 

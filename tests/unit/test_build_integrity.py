@@ -107,3 +107,20 @@ def test_validate_leaves_out_temp_files_of_writes_in_progress(tmp_path):
         tmp.unlink()
     # listed, then renamed into place before its lock was looked at: gone, so not a leftover
     assert build.temp_busy(data, data / ".dataset.json.gone.tmp")
+
+
+def test_a_validator_stamps_a_shard_only_under_its_task_lock(tmp_path):
+    """A stamp's temp file is, like every write of a task's files, made under the task's lock: a validator
+    that finds the task held by another process writes no stamp (and so leaves no temp file another validator
+    could take for a killed writer's); with the lock free it stamps."""
+    from orchardgen import atomic
+    from orchardgen.dataset import validate as v
+    from tests.helpers.shards import make_dataset
+
+    data = make_dataset(tmp_path / "d")
+    e = json.loads((data / "dataset.json").read_text())["shards"][0]
+    with atomic.dir_lock(data / ".locks" / f"{e['task_id']}.lock"):
+        assert v.validate(data) == []
+        assert not v.stamp_path(data, e).exists()
+    assert v.validate(data) == []
+    assert v.stamp_path(data, e).exists()
