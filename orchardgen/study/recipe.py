@@ -147,6 +147,8 @@ class Finetune:
     size: int | None = opt(None, lo=14)
     batch_size: int | None = opt(None, lo=1)
     max_steps_per_epoch: int | None = opt(None, lo=0)
+    lr: float | None = opt(None, lo=0, lo_open=True, doc="encoder learning rate (default: the config's; a few"
+                           " steps of a tiny random DA2 need more than the paper's 5e-6 to move at all)")
     input_size: int = opt(518, lo=14, hi=4096, doc="predict's input size for the fine-tuned models")
     predict: str = opt("all", choices=("all", "val", "none"), doc="frames the fine-tuned models predict (a variant"
                        " that [refine] sources name as ft:VARIANT always predicts all: the refiners train on it)")

@@ -197,7 +197,7 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
     if ft.enabled:
         tiny = ft.init == "tiny"
         sizes = {"epochs": ft.epochs, "patience": ft.patience, "size": ft.size, "batch_size": ft.batch_size,
-                 "max_steps_per_epoch": ft.max_steps_per_epoch}
+                 "max_steps_per_epoch": ft.max_steps_per_epoch, "lr": ft.lr}
         for label in ft.datasets:
             d, ds = data[label], str(data[label])
             n = fcount(label)

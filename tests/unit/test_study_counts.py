@@ -131,6 +131,7 @@ def test_steps_carry_selection_and_target(tmp_path):
     trains = [s for s in steps if s.kind == "train"]
     assert {(s.meta["dataset"], s.meta["target"]) for s in trains} == {
         ("TRUNK", "trunk"), ("TRUNK", "all"), ("SPUR", "tree")}  # "No mask": TRUNK's compositions only
+    assert {s.job.config.lr for s in trains} == {1e-3}  # [finetune] lr over the config's 5e-6
     for s in trains:
         assert s.job.config.target == s.meta["target"]
         assert s.meta["target"] == "all" or s.job.config.box_mode != "none" or s.meta["group"] == "composition" \
@@ -147,9 +148,10 @@ def test_steps_carry_selection_and_target(tmp_path):
 
 # ---------------------------------------------------------------------- the scale model against the paper's recipe
 
-#: keys the scale model may set where the paper's recipe keeps its configuration files' values (sizes)
+#: keys the scale model may set where the paper's recipe keeps its configuration files' values (sizes and
+#: the schedule that goes with them: epochs, steps, the learning rate of a few steps of a tiny random model)
 SIZES = {"finetune.epochs", "finetune.patience", "finetune.size", "finetune.batch_size",
-         "finetune.max_steps_per_epoch", "finetune.input_size", "models[0].input_size", "refine.epochs", "refine.size",
+         "finetune.max_steps_per_epoch", "finetune.lr", "finetune.input_size", "models[0].input_size", "refine.epochs", "refine.size",
          "refine.base", "refine.levels"}
 #: keys whose values differ (paths, weights and the names given to them, the recipe's own name, tree counts)
 PATHS = {"name", "split_trees", "datasets.TRUNK.path", "datasets.SPUR.path", "datasets.TRUNK.recipe",
