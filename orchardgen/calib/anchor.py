@@ -211,8 +211,11 @@ def _anchor_sweep(data_dir, pred_name: str, spec: FitSpec, source: str, lambdas,
     for p in p1:
         for k, a in p[2].items():
             shots.setdefault(k, Accumulator()).merge(a)
-    if trunk.w == 0 or trunk.cxx <= 0:
+    if trunk.w == 0:
         raise InputError(f"--pred {pred_name}: no train trunk pixels to fit")
+    if not trunk.cxx > 0:
+        raise InputError(f"--pred {pred_name}: the predictions have one value on every train trunk pixel:"
+                         " α and β are undetermined")
     if box.w == 0:
         raise InputError(f"--pred {pred_name}: no train frame shows the box (use camera sets with box = true)")
     strat = strategies(trunk, box, shots, lambdas)

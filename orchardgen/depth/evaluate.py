@@ -125,10 +125,14 @@ def _evaluate(data_dir, pred_name: str, mask: str, depth_range, split: str, pool
     out = acc.result()
     if out["pixels"] == 0:
         raise InputError(f"--pred {pred_name}: no valid {mask} pixels in split {split!r} within {lo}–{hi} m")
-    fit = acc.fit.fit()
+    try:  # a diagnostic: a set of one value on these pixels scores, it just has no line
+        f = acc.fit.fit()
+        fit, line = (f.alpha, f.beta), {"gt_vs_pred_alpha": f.alpha, "gt_vs_pred_beta": f.beta}
+    except ValueError as exc:
+        fit, line = None, {"gt_vs_pred_alpha": None, "gt_vs_pred_beta": None, "note": str(exc)}
     doc = {"pred": pred_name, "mask": mask, "split": split, "range_m": [lo, hi], "depth_kind": depth["depth_kind"],
            **cov.to_dict(), **out,
-           "fitted_line": {"gt_vs_pred_alpha": fit.alpha, "gt_vs_pred_beta": fit.beta},
+           "fitted_line": line,
            "images": acc.images, **_cut_points(parts), "split_draw": draw,
            "provenance": provenance.record(data_dir, ps, mask=mask, depth_kind=depth["depth_kind"], floor_m=floor)}
     if other is not None:
@@ -143,7 +147,7 @@ def _evaluate(data_dir, pred_name: str, mask: str, depth_range, split: str, pool
     g = np.concatenate([p[1] for p in parts])
     pr = np.concatenate([p[2] for p in parts])
     step = max(1, len(g) // SAMPLE_CAP)
-    plots = {"gt": g[::step], "pred": pr[::step], "fit": (fit.alpha, fit.beta)}
+    plots = {"gt": g[::step], "pred": pr[::step], "fit": fit}
     return doc, plots
 
 
@@ -204,9 +208,11 @@ def write_plots(plots: dict, prefix) -> list[str]:
     h, xe, ye = np.histogram2d(g, np.clip(p, lo, hi), bins=120, range=((lo, hi), (lo, hi)))
     ax.imshow(np.log1p(h.T), origin="lower", extent=(lo, hi, lo, hi), cmap="magma", aspect="auto")
     xs = np.array([lo, hi])
-    a, b = plots["fit"]
     ax.plot(xs, xs, color="white", lw=0.8, ls="--", label="prediction = GT")
-    ax.plot(xs, (xs - b) / a if a else xs, color="cyan", lw=1.0, label=f"least squares: GT = {a:.3f}·pred + {b:.3f}")
+    if plots["fit"] is not None:  # none for a set of one value on these pixels
+        a, b = plots["fit"]
+        ax.plot(xs, (xs - b) / a if a else xs, color="cyan", lw=1.0,
+                label=f"least squares: GT = {a:.3f}·pred + {b:.3f}")
     ax.set_xlim(lo, hi)
     ax.set_ylim(lo, hi)
     ax.set_xlabel("ground-truth depth (m)")

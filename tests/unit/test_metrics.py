@@ -1,6 +1,7 @@
 """Every depth metric against a hand-computed example."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -68,3 +69,29 @@ def test_invalid_pixels_are_clamped_scored_and_counted():
     assert rm.merge(other).images == 3 and rm.invalid == 4
     with pytest.raises(ValueError):
         metrics.clamp_scored(np.ones(2), floor=float("nan"))
+
+
+def test_eval_of_a_set_of_one_value_scores_it_without_a_fitted_line(tmp_path):
+    """A model that predicts one value on every scored pixel (a fine-tuned tiny model's saturated head, say) is
+    scored like any other; only the diagnostic GT-against-prediction line is undetermined: null, with why, and
+    the density plot draws none (it stopped the scale model's study with a traceback)."""
+    import numpy as np
+
+    from orchardgen import dataset
+    from orchardgen.depth import evaluate
+    from orchardgen.depth.predictions import Writer
+    from tests.helpers.shards import make_dataset
+
+    d = make_dataset(tmp_path / "d")
+    ds = dataset.open(d)
+    with Writer(d, "flat", "metric", {"test": True}) as w:
+        for e in ds.shards:
+            w.write_task(e["task_id"], ((f["frame_id"], np.full(f["depth"].shape, 2.0, np.float32))
+                                        for f in ds.rows(e, columns=["frame_id", "depth"])))
+        w.finish([], [])
+    doc, plots = evaluate.evaluate(d, "flat", "trunk", (0.0, 100.0), "val")
+    assert doc["pixels"] > 0 and np.isfinite(doc["pooled"]["rmse"])
+    assert doc["fitted_line"]["gt_vs_pred_alpha"] is None and "no spread" in doc["fitted_line"]["note"]
+    assert plots["fit"] is None
+    paths = evaluate.write_plots(plots, str(tmp_path / "flat"))
+    assert paths and all(os.path.isfile(p) for p in paths)
