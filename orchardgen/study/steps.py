@@ -201,9 +201,8 @@ def plan(rec: StudyRecipe, out: str | Path) -> list[Step]:
         for label in ft.datasets:
             d, ds = data[label], str(data[label])
             n = fcount(label)
-            for (group, vname, bm, sel, target), seed in itertools.product(
-                    [(v.group, v.name, v.box_mode, v.select, v.target) for v in rec.finetune_variants(label)],
-                    rec.seeds):
+            for v, seed in itertools.product(rec.finetune_variants(label), rec.seeds):
+                group, vname, bm, sel, target = v.group, v.name, v.box_mode, v.select, v.target
                 run = out / "finetune" / label / f"{group}_{vname}" / f"s{seed}"
                 target = target or rec.datasets[label].target
                 tid = f"train:{label}:{group}_{vname}:s{seed}"

@@ -8,6 +8,7 @@ from orchardgen.cli import cli
 from orchardgen.commands.types import TORCH_DEVICE_DEFAULT, TorchDevice
 from orchardgen.vocab import RENDER_DEVICES
 from tests.helpers import ROOT
+from tools import cli_doc
 
 GROUPS = ["trees", "scene", "dataset", "predictions", "calibrate", "da2", "refine", "selfsup", "study", "cluster"]
 #: Commands that make a dataset (from a recipe, into --out); every other command of these groups reads one.
@@ -21,13 +22,9 @@ TORCH = {("predictions", "infer"), ("predictions", "tile"), ("da2", "train"), ("
 RENDERS = {("scene", "render"), ("dataset", "build")}
 
 
-def commands(group=cli, path=()):
-    for name in group.list_commands(None):
-        cmd = group.get_command(None, name)
-        if isinstance(cmd, click.Group):
-            yield from commands(cmd, path + (name,))
-        else:
-            yield path + (name,), cmd
+def commands():
+    """(path, command) of every command of the CLI: the walk docs/cli.md is made with."""
+    return cli_doc.commands(cli)
 
 
 def option(cmd, name):

@@ -11,7 +11,6 @@ from orchardgen.errors import InputError
 from tests.helpers import ROOT
 
 
-
 def test_recipe_errors(tmp_path):
     from orchardgen.study import recipe as recipes
 
